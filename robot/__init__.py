@@ -1,0 +1,1 @@
+"""The on-robot daemon: devices, lockstep sampler, recorder, drive arbiter."""

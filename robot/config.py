@@ -1,0 +1,231 @@
+"""The robot's configuration: one TOML file, validated before anything starts.
+
+The schema is a tree of msgspec Structs: msgspec rejects unknown keys, wrong
+types and out-of-range values, and says where; ``load_config`` turns that into
+one line naming the file, the key and the problem. Every field has a default,
+so an empty file (or none, with ``--sim``) is the simulated rig.
+"""
+
+from __future__ import annotations
+
+import re
+import tomllib
+from pathlib import Path
+from typing import Annotated, Any, Literal
+
+import msgspec
+
+Pos = Annotated[float, msgspec.Meta(gt=0)]
+NonNeg = Annotated[float, msgspec.Meta(ge=0)]
+Fraction = Annotated[float, msgspec.Meta(ge=0, le=1)]
+
+
+class _Strict(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
+    pass
+
+
+class SessionConfig(_Strict):
+    rate_hz: Annotated[float, msgspec.Meta(gt=0, le=30)] = 10.0
+    durable_interval_s: Annotated[float, msgspec.Meta(gt=0, le=10)] = 1.0
+    min_free_mb: NonNeg = 200.0  # a session will not start below this much free disk
+    stop_free_mb: NonNeg = 20.0  # a running session is closed when free disk falls below this
+    late_fraction: Annotated[float, msgspec.Meta(gt=0, lt=1)] = 0.5  # of a period
+
+
+class DriveConfig(_Strict):
+    max_linear: Pos = 0.5  # m/s
+    max_angular: Pos = 2.5  # rad/s
+    max_linear_accel: Pos = 1.5  # m/s^2
+    max_angular_accel: Pos = 8.0  # rad/s^2
+    deadman_s: Annotated[float, msgspec.Meta(gt=0, le=5)] = 0.5
+    track_width: Pos = 0.36  # m, for mixing (linear, angular) into track speeds
+    update_hz: Annotated[float, msgspec.Meta(ge=10, le=500)] = 50.0
+
+
+class EncodersConfig(_Strict):
+    rate_hz: Annotated[float, msgspec.Meta(ge=50, le=1000)] = 200.0
+    backend: Literal["sim"] = "sim"
+    port: str = "/dev/ttyACM0"
+    baudrate: Annotated[int, msgspec.Meta(gt=0)] = 115200
+
+
+class ImuConfig(_Strict):
+    backend: Literal["sim"] = "sim"
+    bus: Annotated[int, msgspec.Meta(ge=0)] = 1
+    address: Annotated[int, msgspec.Meta(ge=0, le=127)] = 0x68
+    rate_hz: Annotated[float, msgspec.Meta(ge=100, le=1000)] = 200.0
+
+
+class CameraConfig(_Strict):
+    backend: Literal["sim", "none"] = "sim"
+    device: str = "/dev/video0"
+    width: Annotated[int, msgspec.Meta(gt=0)] = 1920
+    height: Annotated[int, msgspec.Meta(gt=0)] = 1080
+    fps: Annotated[float, msgspec.Meta(gt=0, le=120)] = 30.0
+    jpeg_quality: Annotated[int, msgspec.Meta(ge=10, le=100)] = 90
+
+
+class MotorsConfig(_Strict):
+    backend: Literal["sim"] = "sim"
+    bus: Annotated[int, msgspec.Meta(ge=0)] = 1
+    address: Annotated[int, msgspec.Meta(ge=0, le=127)] = 0x40
+    max_track_speed: Pos = 0.8  # m/s at full throttle
+
+
+class LidarConfig(_Strict):
+    backend: Literal["sim", "none"] = "sim"
+    port: str = "/dev/ttyUSB0"
+    rate_hz: Annotated[float, msgspec.Meta(ge=1, le=20)] = 7.0
+
+
+class DevicesConfig(_Strict):
+    encoders: EncodersConfig = msgspec.field(default_factory=EncodersConfig)
+    imu: ImuConfig = msgspec.field(default_factory=ImuConfig)
+    camera: CameraConfig = msgspec.field(default_factory=CameraConfig)
+    motors: MotorsConfig = msgspec.field(default_factory=MotorsConfig)
+    lidar: LidarConfig = msgspec.field(default_factory=LidarConfig)
+
+
+class SimRobotConfig(_Strict):
+    """The simulated tracked robot (the paper's: 42 x 30 x 18 cm)."""
+
+    width: Pos = 0.42
+    length: Pos = 0.30
+    height: Pos = 0.18
+    track_width: Pos = 0.36  # physical distance between track centre lines, m
+    sprocket_radius: Pos = 0.03  # m; the encoders sit on the sprocket shafts
+    motor_time_constant: Pos = 0.12  # s, first-order lag of track speed
+    # Skid-steer slip: the instantaneous centres of rotation of the tracks lie
+    # outside them, so the robot turns slower than (v_r - v_l) / track_width:
+    # effective track width = track_width * (icr_base + icr_per_rad_s * |turn rate|).
+    icr_base: Annotated[float, msgspec.Meta(ge=1, le=3)] = 1.15
+    icr_per_rad_s: Annotated[float, msgspec.Meta(ge=0, le=2)] = 0.12
+    longitudinal_slip: Fraction = 0.02  # share of track speed lost to the ground
+    slip_noise: NonNeg = 0.01  # random variation of the slip, per sqrt(s)
+    start_pose: tuple[float, float, float] = (1.5, 0.75, 0.0)  # x, y (m), theta (rad)
+
+
+class SimEncodersConfig(_Strict):
+    rotary_counts_per_rev: Annotated[int, msgspec.Meta(gt=0)] = 80  # KY-040: 20 detents x 4 edges
+    optical_counts_per_rev: Annotated[int, msgspec.Meta(gt=0)] = 40  # 20 slots, both edges
+
+
+class SimImuConfig(_Strict):
+    """MPU-6050-like noise; defaults near its data sheet at a 98 Hz low-pass filter."""
+
+    gyro_noise: NonNeg = 0.0015  # rad/s, white, per sample
+    gyro_bias_sigma: NonNeg = 0.01  # rad/s, constant bias drawn once per axis
+    gyro_bias_walk: NonNeg = 0.0002  # rad/s per sqrt(s)
+    accel_noise: NonNeg = 0.04  # m/s^2
+    accel_bias_sigma: NonNeg = 0.05  # m/s^2
+    accel_bias_walk: NonNeg = 0.001  # m/s^2 per sqrt(s)
+
+
+class SimCameraConfig(_Strict):
+    """The overhead camera: pinhole with radial distortion, looking down."""
+
+    position: tuple[float, float, float] = (1.5, 0.75, 2.6)  # m, floor coordinates
+    tilt_deg: Annotated[float, msgspec.Meta(ge=0, le=30)] = 3.0  # away from straight down
+    tilt_azimuth_deg: float = 30.0  # direction of the tilt on the floor
+    yaw_deg: float = 0.0  # rotation of the image about the optical axis
+    focal_px: Pos = 1400.0
+    k1: float = -0.12
+    k2: float = 0.03
+    noise_sigma: NonNeg = 2.0  # grey levels
+    exposure_ms: NonNeg = 8.0  # motion blur: the robot moves this long during a frame
+    supersample: Annotated[int, msgspec.Meta(ge=1, le=8)] = 3
+
+
+class SimLidarConfig(_Strict):
+    beams: Annotated[int, msgspec.Meta(ge=8, le=4096)] = 360
+    range_noise: NonNeg = 0.01  # m
+    max_range: Pos = 8.0
+    min_range: NonNeg = 0.15
+    dropout: Fraction = 0.01  # share of beams with no return
+
+
+class SimConfig(_Strict):
+    seed: int = 1
+    physics_hz: Annotated[float, msgspec.Meta(ge=100, le=2000)] = 200.0
+    robot: SimRobotConfig = msgspec.field(default_factory=SimRobotConfig)
+    encoders: SimEncodersConfig = msgspec.field(default_factory=SimEncodersConfig)
+    imu: SimImuConfig = msgspec.field(default_factory=SimImuConfig)
+    camera: SimCameraConfig = msgspec.field(default_factory=SimCameraConfig)
+    lidar: SimLidarConfig = msgspec.field(default_factory=SimLidarConfig)
+
+
+class Config(_Strict):
+    state_dir: str = "/var/lib/robotd"
+    survey: str = ""  # arena survey file; empty: the simulated arena's built-in survey
+    session: SessionConfig = msgspec.field(default_factory=SessionConfig)
+    drive: DriveConfig = msgspec.field(default_factory=DriveConfig)
+    devices: DevicesConfig = msgspec.field(default_factory=DevicesConfig)
+    sim: SimConfig = msgspec.field(default_factory=SimConfig)
+
+
+class ConfigError(ValueError):
+    """A config that cannot be used. ``str()`` is the one line to show the user."""
+
+
+_PATH_RE = re.compile(r" - at `\$\.?(.*)`$")
+
+
+def _explain(source: str, err: msgspec.ValidationError) -> str:
+    msg = str(err)
+    key = ""
+    m = _PATH_RE.search(msg)
+    if m:
+        key = m.group(1)
+        msg = msg[: m.start()]
+    unknown = re.match(r"Object contains unknown field `(.+)`", msg)
+    if unknown:
+        key = f"{key}.{unknown.group(1)}" if key else unknown.group(1)
+        msg = "unknown key"
+    return f"{source}: {key or '(top level)'}: {msg}"
+
+
+def config_from_dict(data: dict[str, Any], source: str = "<config>") -> Config:
+    try:
+        cfg = msgspec.convert(data, type=Config)
+    except msgspec.ValidationError as e:
+        raise ConfigError(_explain(source, e)) from None
+    if cfg.session.rate_hz > cfg.devices.camera.fps and cfg.devices.camera.backend != "none":
+        raise ConfigError(
+            f"{source}: session.rate_hz: {cfg.session.rate_hz} Hz is faster than the camera's "
+            f"{cfg.devices.camera.fps} fps (one record per camera frame)"
+        )
+    return cfg
+
+
+def _merge(base: dict[str, Any], extra: dict[str, Any]) -> None:
+    for key, value in extra.items():
+        if isinstance(value, dict) and isinstance(base.get(key), dict):
+            _merge(base[key], value)
+        else:
+            base[key] = value
+
+
+def load_config(path: Path | None, *, overrides: dict[str, Any] | None = None) -> Config:
+    """Load a config file (None: the built-in simulated rig), then apply command-line overrides."""
+    if path is None:
+        data: dict[str, Any] = {}
+        source = "<built-in sim config>"
+    else:
+        source = str(path)
+        try:
+            data = tomllib.loads(Path(path).read_text())
+        except FileNotFoundError:
+            raise ConfigError(f"{source}: no such config file") from None
+        except IsADirectoryError:
+            raise ConfigError(f"{source}: is a directory, not a config file") from None
+        except UnicodeDecodeError:
+            raise ConfigError(f"{source}: not a text file") from None
+        except tomllib.TOMLDecodeError as e:
+            raise ConfigError(f"{source}: not valid TOML: {e}") from None
+    _merge(data, overrides or {})
+    return config_from_dict(data, source)
+
+
+def config_to_dict(cfg: Config) -> dict[str, Any]:
+    out: dict[str, Any] = msgspec.to_builtins(cfg)
+    return out

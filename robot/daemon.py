@@ -1,0 +1,328 @@
+"""The robot daemon: devices, drive arbiter and lockstep recording on asyncio.
+
+Tasks:
+- the arbiter loop: updates the drive at its rate and exactly on the deadman;
+- the session loop (while recording): ticks on absolute deadlines
+  t0 + k / rate (no drift), one record per tick, late ticks recorded as late;
+- the autopilot (``--drive``): sends commands at 20 Hz, as the station does;
+- the systemd watchdog.
+Blocking work (rendering or grabbing a frame, writing and syncing the log)
+runs in worker threads so that the loop keeps its deadlines.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import logging
+import signal
+import time
+from collections.abc import Callable, Coroutine
+from concurrent.futures import Future, ThreadPoolExecutor
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from robot.arbiter import DriveArbiter
+from robot.clock import MonotonicClock
+from robot.config import Config, config_to_dict
+from robot.devices.base import Frame
+from robot.drive_source import DriveSource
+from robot.recorder import (
+    RecorderLimits,
+    SessionError,
+    SessionRecorder,
+    new_session_id,
+    recover_interrupted,
+)
+from robot.rig import Rig
+from robot.sampler import Sampler
+from robot.sdnotify import Notifier
+from shared.records import Record
+
+log = logging.getLogger("robotd")
+
+COMMAND_PERIOD_S = 0.05
+#: How long a tick may wait for the encoder and IMU samples just after the frame.
+STREAM_WAIT_S = 0.02
+#: Ticks fall this long after the camera delivers a frame (see ``_first_tick``).
+PHASE_MARGIN_NS = 3_000_000
+
+
+async def sleep_until_ns(t_ns: int) -> None:
+    delay = (t_ns - time.monotonic_ns()) / 1e9
+    if delay > 0:
+        await asyncio.sleep(delay)
+
+
+@dataclass
+class SessionStats:
+    late_ticks: int = 0
+    records: int = 0
+    jitter_ns: list[int] = field(default_factory=list)
+
+
+class Daemon:
+    def __init__(self, cfg: Config, rig: Rig) -> None:
+        self.cfg = cfg
+        self.rig = rig
+        self.clock = MonotonicClock()
+        self.sessions_dir = Path(cfg.state_dir) / "sessions"
+        self.sessions_dir.mkdir(parents=True, exist_ok=True)
+        self.arbiter = DriveArbiter(cfg.drive, rig.motors, self.clock.now_ns())
+        self.notifier = Notifier()
+        self._io = ThreadPoolExecutor(max_workers=1, thread_name_prefix="disk")
+        self._grab = ThreadPoolExecutor(max_workers=1, thread_name_prefix="camera")
+        self._sync = ThreadPoolExecutor(max_workers=1, thread_name_prefix="sync")
+        self._write_error: BaseException | None = None
+        self.recorder: SessionRecorder | None = None
+        self._session_task: asyncio.Task[None] | None = None
+        self._stop = asyncio.Event()
+        self.stats = SessionStats()
+        self.last_error = ""
+        self.on_record: list[Callable[[Record], None]] = []
+
+    # -- sessions -----------------------------------------------------------------
+
+    def recover(self) -> None:
+        for report in recover_interrupted(self.sessions_dir):
+            log.warning("%s", report)
+
+    def start_session(self, label: str) -> str:
+        if self.recorder is not None and not self.recorder.closed:
+            raise SessionError(f"session {self.recorder.manifest.id} is already recording")
+        cfg = self.cfg
+        recorder = SessionRecorder.create(
+            self.sessions_dir / new_session_id(label),
+            label=label,
+            start_ns=self.clock.now_ns(),
+            rate_hz=cfg.session.rate_hz,
+            limits=RecorderLimits(
+                durable_interval_ns=round(cfg.session.durable_interval_s * 1e9),
+                min_free_mb=cfg.session.min_free_mb,
+                stop_free_mb=cfg.session.stop_free_mb,
+            ),
+            config=config_to_dict(cfg),
+            survey=self.rig.survey.raw,
+            simulated=self.rig.world is not None,
+            truth=self.rig.truth if self.rig.world is not None else None,
+            auto_sync=False,
+        )
+        self.recorder = recorder
+        self.stats = SessionStats()
+        self._session_task = asyncio.get_running_loop().create_task(self._session_loop(recorder))
+        log.info("session %s started", recorder.manifest.id)
+        return recorder.manifest.id
+
+    async def stop_session(self, reason: str = "requested") -> str | None:
+        task, recorder = self._session_task, self.recorder
+        if task is None or recorder is None:
+            return None
+        task.cancel()
+        with contextlib.suppress(asyncio.CancelledError):
+            await task
+        self._session_task = None
+        loop = asyncio.get_running_loop()
+        await loop.run_in_executor(self._io, recorder.close, reason, self.clock.now_ns())
+        log.info(
+            "session %s closed (%s): %d records",
+            recorder.manifest.id,
+            reason,
+            recorder.counts.records,
+        )
+        return recorder.manifest.id
+
+    async def _session_loop(self, recorder: SessionRecorder) -> None:
+        rig = self.rig
+        sampler = Sampler(
+            encoders=rig.encoders,
+            imu=rig.imu,
+            camera=rig.camera,
+            lidar=rig.lidar,
+            drive_state=self.arbiter.state,
+        )
+        period_ns = round(1e9 / self.cfg.session.rate_hz)
+        t0, frame_offset = await self._first_tick()
+        sampler.discard_until(t0 - period_ns)
+        self._write_error = None
+        sync_task = asyncio.get_running_loop().create_task(self._sync_loop(recorder))
+        try:
+            await self._ticks(recorder, sampler, t0, period_ns, frame_offset)
+        finally:
+            sync_task.cancel()
+
+    async def _ticks(
+        self,
+        recorder: SessionRecorder,
+        sampler: Sampler,
+        t0: int,
+        period_ns: int,
+        frame_offset: int,
+    ) -> None:
+        late_ns = round(self.cfg.session.late_fraction * period_ns)
+        last_seq = -1
+        k = 0
+        while True:
+            tick = t0 + k * period_ns
+            await sleep_until_ns(tick)
+            wake = self.clock.now_ns()
+            self.stats.jitter_ns.append(wake - tick)
+            # the capture time this tick's frame should have (ticks are phase-locked to frames)
+            expected = tick - frame_offset
+            frame = await self._frame_for_tick(last_seq, expected, period_ns, tick + late_ns)
+            if frame is not None:
+                last_seq = frame.seq
+            t_rec = frame.t_ns if frame is not None else expected
+            reached = await self._streams_at(sampler, t_rec)
+            missed = self.rig.camera is not None and frame is None
+            late = wake - tick > late_ns or missed or not reached
+            record = sampler.build(
+                seq=k, t_ns=t_rec, tick_ns=tick, wake_ns=wake, frame=frame, late=late
+            )
+            self.stats.records += 1
+            self.stats.late_ticks += int(late)
+            if self._write_error is not None:
+                self.last_error = str(self._write_error)
+                log.warning("recording stopped: %s", self._write_error)
+                self._session_task = None
+                return
+            # not awaited: the disk thread writes in order while the next tick is prepared
+            self._io.submit(recorder.append, record).add_done_callback(self._write_done)
+            for cb in self.on_record:
+                cb(record)
+            k += 1
+
+    async def _first_tick(self) -> tuple[int, int]:
+        """(first tick time, tick time - capture time of the frame that tick gets).
+
+        Ticks are phase-locked to the camera: they fall just after it delivers a
+        frame, so each tick finds a frame it has not used yet instead of waiting
+        up to a camera period for one (which at 30 Hz would make every tick late).
+        """
+        camera = self.rig.camera
+        if camera is None:
+            return self.clock.now_ns() + PHASE_MARGIN_NS, 0
+        loop = asyncio.get_running_loop()
+        first = await loop.run_in_executor(self._grab, camera.latest)
+        give_up = self.clock.now_ns() + 3 * camera.period_ns
+        frame = first
+        while self.clock.now_ns() < give_up:
+            frame = await loop.run_in_executor(self._grab, camera.latest)
+            if frame is not None and (first is None or frame.seq != first.seq):
+                break
+            await asyncio.sleep(0.001)
+        t0 = self.clock.now_ns() + PHASE_MARGIN_NS
+        return t0, (t0 - frame.t_ns) if frame is not None else 0
+
+    async def _frame_for_tick(
+        self, last_seq: int, expected_ns: int, period_ns: int, wait_until_ns: int
+    ) -> Frame | None:
+        """The camera frame that belongs to this tick, or None when there is none.
+
+        A frame belongs to the tick whose expected capture time is nearest; a
+        newer one (the loop fell behind) is left for a later tick, so record
+        times stay strictly increasing. If the frame is not there yet, wait for
+        it until the tick would count as late.
+        """
+        camera = self.rig.camera
+        if camera is None:
+            return None
+        loop = asyncio.get_running_loop()
+        while True:
+            frame = await loop.run_in_executor(self._grab, camera.latest)
+            if frame is not None and frame.seq != last_seq:
+                if frame.t_ns > expected_ns + period_ns // 2:
+                    return None  # belongs to a later tick: this one missed its frame
+                return frame
+            if self.clock.now_ns() >= wait_until_ns:
+                return None
+            await asyncio.sleep(0.002)
+
+    async def _streams_at(self, sampler: Sampler, t_ns: int) -> bool:
+        """Poll the streams until each has a sample at or after t_ns (or give up)."""
+        give_up = self.clock.now_ns() + round(STREAM_WAIT_S * 1e9)
+        sampler.poll()
+        while not sampler.streams_reached(t_ns):
+            if self.clock.now_ns() >= give_up:
+                return False
+            await asyncio.sleep(0.001)
+            sampler.poll()
+        return True
+
+    def _write_done(self, fut: Future[None]) -> None:
+        exc = None if fut.cancelled() else fut.exception()
+        if exc is not None and self._write_error is None:
+            self._write_error = exc
+
+    async def _sync_loop(self, recorder: SessionRecorder) -> None:
+        """fdatasync on its own thread and schedule, so a slow disk never delays a tick."""
+        loop = asyncio.get_running_loop()
+        while not recorder.closed:
+            await asyncio.sleep(self.cfg.session.durable_interval_s)
+            await loop.run_in_executor(self._sync, recorder.sync)
+
+    # -- loops ------------------------------------------------------------------------
+
+    async def _arbiter_loop(self) -> None:
+        while True:
+            await sleep_until_ns(self.arbiter.next_deadline(self.clock.now_ns()))
+            self.arbiter.update(self.clock.now_ns())
+
+    async def _autopilot(self, drive: DriveSource) -> None:
+        while True:
+            cmd = drive(self.clock.now_ns())
+            if cmd is None:
+                self.arbiter.stop(self.clock.now_ns())
+                return
+            if not self.arbiter.estopped:
+                self.arbiter.command(cmd[0], cmd[1], self.clock.now_ns())
+            await asyncio.sleep(COMMAND_PERIOD_S)
+
+    async def _watchdog(self, interval: float) -> None:
+        while True:
+            self.notifier.watchdog()
+            await asyncio.sleep(interval)
+
+    def request_stop(self) -> None:
+        self._stop.set()
+
+    async def run(
+        self,
+        *,
+        record_label: str | None = None,
+        duration_s: float | None = None,
+        drive: DriveSource | None = None,
+        extra: list[Callable[[Daemon], Coroutine[None, None, None]]] | None = None,
+    ) -> int:
+        loop = asyncio.get_running_loop()
+        for sig in (signal.SIGTERM, signal.SIGINT):
+            loop.add_signal_handler(sig, self.request_stop)
+        self.recover()
+        tasks = [asyncio.create_task(self._arbiter_loop())]
+        if self.notifier.watchdog_interval_s:
+            tasks.append(asyncio.create_task(self._watchdog(self.notifier.watchdog_interval_s)))
+        for start in extra or []:
+            tasks.append(asyncio.create_task(start(self)))
+        try:
+            if record_label is not None:
+                sid = self.start_session(record_label)
+                print(f"recording session {sid}", flush=True)
+            if drive is not None:
+                tasks.append(asyncio.create_task(self._autopilot(drive)))
+            self.notifier.ready("recording" if record_label is not None else "idle")
+            if duration_s is not None:
+                with contextlib.suppress(TimeoutError):
+                    await asyncio.wait_for(self._stop.wait(), duration_s)
+            else:
+                await self._stop.wait()
+            self.notifier.stopping()
+            self.arbiter.estop(self.clock.now_ns())
+            await self.stop_session("duration" if not self._stop.is_set() else "shutdown")
+        finally:
+            for t in tasks:
+                t.cancel()
+            await asyncio.gather(*tasks, return_exceptions=True)
+            self.rig.close()
+            self._io.shutdown(wait=True)
+            self._grab.shutdown(wait=True)
+            self._sync.shutdown(wait=True)
+        return 0

@@ -1,0 +1,1 @@
+"""Device interfaces (``base``) and their implementations: ``sim`` and, later, real drivers."""

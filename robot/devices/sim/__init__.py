@@ -1,0 +1,1 @@
+"""Simulated devices: every one reads the same simulated world."""

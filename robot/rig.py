@@ -1,0 +1,96 @@
+"""The composition root for devices: the only place that chooses real or simulated.
+
+Today every backend is simulated (the real drivers come with the hardware
+issue, behind the same interfaces); ``none`` leaves out the camera or LiDAR.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from robot.clock import Clock
+from robot.config import Config
+from robot.devices.base import Camera, Encoders, Imu, Lidar, Motors
+from robot.devices.sim.world import World
+from shared.survey import DEFAULT_SURVEY, Survey, load_survey
+
+
+@dataclass
+class Rig:
+    clock: Clock
+    survey: Survey
+    encoders: Encoders | None
+    imu: Imu | None
+    camera: Camera | None
+    lidar: Lidar | None
+    motors: Motors
+    world: World | None = None
+    closed: bool = field(default=False)
+
+    def truth(self, t_ns: int) -> tuple[float, float, float, float, float]:
+        assert self.world is not None
+        p = self.world.pose_at(t_ns)
+        return float(p.x), float(p.y), float(p.theta), float(p.v), float(p.w)
+
+    def close(self) -> None:
+        if self.closed:
+            return
+        self.closed = True
+        self.motors.neutral()
+        for dev in (self.encoders, self.imu, self.camera, self.lidar, self.motors):
+            if dev is not None:
+                dev.close()
+
+
+def survey_for(cfg: Config) -> Survey:
+    return load_survey(Path(cfg.survey)) if cfg.survey else load_survey(DEFAULT_SURVEY)
+
+
+def build_rig(cfg: Config, clock: Clock, *, camera: bool = True) -> Rig:
+    from robot.devices.sim.camera import SimCamera
+    from robot.devices.sim.sensors import SimEncoders, SimImu, SimLidar, SimMotors
+
+    survey = survey_for(cfg)
+    sim = cfg.sim
+    dev = cfg.devices
+    world = World(sim, clock.now_ns())
+    encoders = SimEncoders(
+        world,
+        clock,
+        sim.encoders.rotary_counts_per_rev,
+        sim.encoders.optical_counts_per_rev,
+        dev.encoders.rate_hz,
+    )
+    imu = SimImu(world, clock, sim.imu, dev.imu.rate_hz, sim.seed)
+    cam: Camera | None = None
+    if camera and dev.camera.backend == "sim":
+        import numpy as np
+
+        from robot.devices.sim.camera_model import CameraModel
+        from robot.devices.sim.render import OverheadRenderer
+
+        model = CameraModel.from_config(sim.camera, dev.camera.width, dev.camera.height)
+        renderer = OverheadRenderer(
+            model,
+            survey,
+            sim.robot,
+            noise_sigma=sim.camera.noise_sigma,
+            exposure_ms=sim.camera.exposure_ms,
+            supersample=sim.camera.supersample,
+            jpeg_quality=dev.camera.jpeg_quality,
+            rng=np.random.default_rng([sim.seed, 5]),
+        )
+        cam = SimCamera(
+            world,
+            clock,
+            renderer,
+            fps=dev.camera.fps,
+            width=dev.camera.width,
+            height=dev.camera.height,
+        )
+    lidar: Lidar | None = None
+    if dev.lidar.backend == "sim":
+        lidar = SimLidar(world, clock, sim.lidar, survey.arena, dev.lidar.rate_hz, sim.seed)
+    motors = SimMotors(world, clock, dev.motors.max_track_speed)
+    return Rig(clock, survey, encoders, imu, cam, lidar, motors, world)

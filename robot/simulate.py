@@ -1,0 +1,113 @@
+"""Offline simulation: a whole session on a virtual clock, as fast as the machine allows.
+
+It runs the same rig, arbiter, sampler and recorder as the daemon; only the
+clock differs. Drive commands are sent at 20 Hz, as the station sends them.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
+
+from robot.arbiter import DriveArbiter
+from robot.clock import VirtualClock
+from robot.config import Config, config_to_dict
+from robot.drive_source import make_drive_source
+from robot.recorder import DiskFull, RecorderLimits, SessionRecorder
+from robot.rig import build_rig
+from robot.sampler import Sampler
+from shared.session import Manifest
+
+COMMAND_PERIOD_NS = 50_000_000
+START_NS = 1_000_000_000
+
+
+def simulate(
+    cfg: Config,
+    *,
+    duration_s: float,
+    out: Path,
+    label: str = "simulated",
+    pattern: str | None = "random",
+    script: Path | None = None,
+    camera: bool = True,
+    progress: bool = True,
+) -> Manifest:
+    clock = VirtualClock(START_NS)
+    rig = build_rig(cfg, clock, camera=camera)
+    drive = make_drive_source(cfg, rig, START_NS, pattern=pattern, script=script)
+    arbiter = DriveArbiter(cfg.drive, rig.motors, START_NS)
+    sampler = Sampler(
+        encoders=rig.encoders,
+        imu=rig.imu,
+        camera=rig.camera,
+        lidar=rig.lidar,
+        drive_state=arbiter.state,
+    )
+    rate = cfg.session.rate_hz
+    period_ns = round(1e9 / rate)
+    limits = RecorderLimits(
+        durable_interval_ns=round(cfg.session.durable_interval_s * 1e9),
+        min_free_mb=cfg.session.min_free_mb,
+        stop_free_mb=cfg.session.stop_free_mb,
+    )
+    cfg_dict = config_to_dict(cfg)
+    recorder = SessionRecorder.create(
+        out,
+        label=label,
+        start_ns=START_NS,
+        rate_hz=rate,
+        limits=limits,
+        config=cfg_dict,
+        survey=rig.survey.raw,
+        simulated=True,
+        truth=rig.truth,
+    )
+    n = round(duration_s * rate)
+    next_cmd = START_NS
+    bar = Progress(
+        TextColumn("simulating"),
+        BarColumn(),
+        TextColumn("{task.completed}/{task.total} records"),
+        TimeRemainingColumn(),
+        disable=not progress,
+    )
+    try:
+        with bar:
+            task = bar.add_task("sim", total=n)
+            for k in range(n):
+                tick = START_NS + (k + 1) * period_ns  # the first frame needs one period
+                # the control loop between ticks: commands at 20 Hz, arbiter at its own rate
+                while True:
+                    t = min(next_cmd, arbiter.next_deadline(clock.now_ns()))
+                    if t > tick:
+                        break
+                    clock.set(t)
+                    if t == next_cmd:
+                        cmd = drive(t) if drive is not None else None
+                        if cmd is not None:
+                            arbiter.command(cmd[0], cmd[1], t)
+                        next_cmd += COMMAND_PERIOD_NS
+                    else:
+                        arbiter.update(t)
+                clock.set(tick)
+                sampler.poll()
+                frame = rig.camera.latest() if rig.camera is not None else None
+                t_rec = frame.t_ns if frame is not None else tick
+                record = sampler.build(
+                    seq=k, t_ns=t_rec, tick_ns=tick, wake_ns=tick, frame=frame, late=False
+                )
+                try:
+                    recorder.append(record)
+                except DiskFull:
+                    break  # the recorder has closed the session cleanly
+                if k % 50 == 0:
+                    bar.update(task, completed=k + 1)
+            bar.update(task, completed=n)
+        recorder.close("duration", clock.now_ns())  # no-op after a disk-full close
+    finally:
+        if not recorder.closed:
+            recorder.close("error", clock.now_ns())
+        rig.close()
+    return recorder.manifest

@@ -1,0 +1,143 @@
+"""Sessions: a folder with a JSON manifest and an append-only record log.
+
+Layout of a session folder::
+
+    <id>/manifest.json    what the session is (see ``Manifest``), replaced atomically
+    <id>/records.log      framed records (``shared.recordlog``, ``shared.records``)
+    <id>/sim_truth.csv    only for simulated sessions: the simulator's true pose at
+                          every record. Simulation truth, never sensor data.
+"""
+
+from __future__ import annotations
+
+import re
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import msgspec
+import numpy as np
+
+from shared import recordlog
+from shared.atomic import write_atomic
+from shared.records import Record, decode_record
+
+MANIFEST = "manifest.json"
+RECORDS = "records.log"
+SIM_TRUTH = "sim_truth.csv"
+SIM_TRUTH_HEADER = (
+    "# SIMULATION TRUTH: the simulator's true pose, not sensor data\nseq,t_ns,x,y,theta,v,w\n"
+)
+
+_ID_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,79}$")
+
+
+class SessionIdError(ValueError):
+    pass
+
+
+def validate_session_id(session_id: str) -> str:
+    """Session ids come from the network too: nothing that could leave the folder."""
+    if not isinstance(session_id, str) or not _ID_RE.match(session_id) or ".." in session_id:
+        raise SessionIdError(f"invalid session id {session_id!r}")
+    return session_id
+
+
+class Counts(msgspec.Struct):
+    records: int = 0
+    late_ticks: int = 0
+    bytes: int = 0
+    frames: int = 0
+    lidar_scans: int = 0
+
+
+class Recovery(msgspec.Struct):
+    """Written when a session interrupted by a crash or power cut was recovered."""
+
+    recovered_at_wall: str
+    records_kept: int
+    bytes_cut: int
+    durable_records_before: int  # what the manifest last promised was on disk
+
+
+class Manifest(msgspec.Struct):
+    id: str
+    label: str
+    state: str  # "recording" | "closed" | "recovered"
+    software_version: str
+    wall_clock_start: str  # ISO 8601, from the wall clock once at start (may be wrong on a Pi)
+    start_ns: int  # monotonic clock at start
+    stop_ns: int | None = None
+    wall_clock_stop: str | None = None
+    stop_reason: str | None = None  # "requested" | "disk_full" | "duration" | "shutdown" | ...
+    rate_hz: float = 10.0
+    simulated: bool = False
+    encoder_channels: list[str] = []
+    counts: Counts = msgspec.field(default_factory=Counts)
+    durable_records: int = 0
+    recovery: Recovery | None = None
+    config: dict[str, Any] = {}
+    survey: dict[str, Any] = {}
+
+
+def write_manifest(folder: Path, manifest: Manifest) -> None:
+    write_atomic(folder / MANIFEST, msgspec.json.format(msgspec.json.encode(manifest)) + b"\n")
+
+
+def read_manifest(folder: Path) -> Manifest:
+    path = folder / MANIFEST
+    try:
+        return msgspec.json.decode(path.read_bytes(), type=Manifest)
+    except FileNotFoundError:
+        raise FileNotFoundError(f"{path}: no manifest (is this a session folder?)") from None
+    except msgspec.ValidationError as e:
+        raise ValueError(f"{path}: bad manifest: {e}") from None
+    except msgspec.DecodeError as e:
+        raise ValueError(f"{path}: manifest is not valid JSON: {e}") from None
+
+
+@dataclass(frozen=True)
+class SimTruth:
+    seq: np.ndarray
+    t_ns: np.ndarray
+    x: np.ndarray
+    y: np.ndarray
+    theta: np.ndarray
+    v: np.ndarray
+    w: np.ndarray
+
+
+class SessionReader:
+    """Reads a session folder: its manifest, its records, its simulation truth if any."""
+
+    def __init__(self, folder: Path) -> None:
+        self.folder = Path(folder)
+        self.manifest = read_manifest(self.folder)
+        self.log_path = self.folder / RECORDS
+        if not self.log_path.exists():
+            raise FileNotFoundError(f"{self.log_path}: session has no record log")
+
+    def __iter__(self) -> Iterator[Record]:
+        for _offset, body in recordlog.iter_frames(self.log_path):
+            yield decode_record(body)
+
+    def records(self) -> list[Record]:
+        return list(self)
+
+    def sim_truth(self) -> SimTruth | None:
+        path = self.folder / SIM_TRUTH
+        if not path.exists():
+            return None
+        data = np.loadtxt(path, delimiter=",", comments="#", skiprows=2, ndmin=2)
+        if data.size == 0:
+            data = np.zeros((0, 7))
+        return SimTruth(
+            seq=data[:, 0].astype(np.int64),
+            t_ns=data[:, 1].astype(np.int64),
+            x=data[:, 2],
+            y=data[:, 3],
+            theta=data[:, 4],
+            v=data[:, 5],
+            w=data[:, 6],
+        )

@@ -1,0 +1,1 @@
+"""The laptop side: inspect, download, ground truth, odometry, evaluation, report."""
