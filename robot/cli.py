@@ -13,6 +13,7 @@ from robot.config import Config, ConfigError, load_config
 from robot.drive_source import DRIVE_CHOICES
 from robot.recorder import SessionError
 from shared.drive_patterns import ScriptError
+from shared.keys import KeyFileError
 from shared.survey import SurveyError
 
 DEFAULT_CONFIG = Path("/etc/robotd/robotd.toml")
@@ -31,6 +32,16 @@ def _config(args: argparse.Namespace) -> Config:
         overrides["sim"] = {"seed": args.seed}
     if getattr(args, "rate", None) is not None:
         overrides["session"] = {"rate_hz": args.rate}
+    server = {}
+    for flag, key in (
+        ("bind", "bind"),
+        ("control_port", "control_port"),
+        ("telemetry_port", "telemetry_port"),
+    ):
+        if getattr(args, flag, None) is not None:
+            server[key] = getattr(args, flag)
+    if server:
+        overrides["server"] = server
     return load_config(path, overrides=overrides)
 
 
@@ -58,7 +69,41 @@ def cmd_run(args: argparse.Namespace) -> int:
     drive = make_drive_source(
         cfg, rig, daemon.clock.now_ns(), pattern=args.drive, script=args.drive_script
     )
-    return asyncio.run(daemon.run(record_label=args.record, duration_s=args.duration, drive=drive))
+    extra = []
+    if not args.no_server:
+        from robot.server import ControlServer
+
+        if args.insecure:
+            print(
+                "robotd: WARNING: --insecure: the control link is neither encrypted nor "
+                "authenticated; anyone on the network can drive this robot",
+                file=sys.stderr,
+            )
+        extra.append(ControlServer(daemon, insecure=args.insecure).serve)
+    return asyncio.run(
+        daemon.run(record_label=args.record, duration_s=args.duration, drive=drive, extra=extra)
+    )
+
+
+def cmd_keys(args: argparse.Namespace) -> int:
+    from shared.keys import init_keys, load_public
+
+    cfg = _config(args)
+    if args.keys_command == "init":
+        public, secret = init_keys(cfg.keys_dir, "robot", force=args.force)
+        print(f"robot key pair: {public} (public), {secret} (secret)")
+        print(f"give {public} to each station (the station pins it: robot_key in its config)")
+        print("authorize a station with: robotd keys authorize STATION.key")
+    elif args.keys_command == "authorize":
+        key = load_public(args.key)  # refuses anything that is not a key file
+        cfg.authorized_keys_dir.mkdir(parents=True, exist_ok=True)
+        name = args.name or args.key.name
+        dest = cfg.authorized_keys_dir / (name if name.endswith(".key") else f"{name}.key")
+        dest.write_text(args.key.read_text())
+        print(f"authorized {key.decode()} as {dest}")
+    else:
+        print(load_public(cfg.keys_dir / "robot.key").decode())
+    return 0
 
 
 def cmd_simulate(args: argparse.Namespace) -> int:
@@ -104,7 +149,35 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--record", metavar="LABEL", help="start recording a session at once")
     run.add_argument("--duration", type=float, help="stop after this many seconds")
     _add_drive_args(run)
+    run.add_argument(
+        "--no-server", action="store_true", help="no control link (headless recording)"
+    )
+    run.add_argument(
+        "--insecure",
+        action="store_true",
+        help="control link without encryption or authentication (prints a warning)",
+    )
+    run.add_argument("--bind", help="address for the control link (overrides server.bind)")
+    run.add_argument("--control-port", type=int, help="overrides server.control_port")
+    run.add_argument("--telemetry-port", type=int, help="overrides server.telemetry_port")
     run.set_defaults(func=cmd_run)
+
+    keys = sub.add_parser("keys", help="the robot's CurveZMQ keys")
+    keys_sub = keys.add_subparsers(dest="keys_command", required=True)
+    for name, text in (
+        ("init", "make the robot's key pair"),
+        ("show", "print the public key"),
+        ("authorize", "authorize a station's public key"),
+    ):
+        k = keys_sub.add_parser(name, help=text)
+        _add_config_args(k)
+        k.add_argument("--state-dir", type=Path, help="overrides state_dir")
+        if name == "init":
+            k.add_argument("--force", action="store_true", help="replace an existing key pair")
+        if name == "authorize":
+            k.add_argument("key", type=Path, metavar="STATION.key")
+            k.add_argument("--name", help="file name in the authorized-keys folder")
+    keys.set_defaults(func=cmd_keys)
 
     sim = sub.add_parser("simulate", help="write a simulated session on a virtual clock")
     sim.add_argument("--config", type=Path, help="robot config file (default: built-in sim)")
@@ -128,7 +201,7 @@ def main(argv: list[str] | None = None) -> int:
     )
     try:
         return int(args.func(args))
-    except (ConfigError, SurveyError, ScriptError, SessionError) as e:
+    except (ConfigError, SurveyError, ScriptError, SessionError, KeyFileError) as e:
         print(f"robotd: {e}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

@@ -154,6 +154,21 @@ class SimConfig(_Strict):
     lidar: SimLidarConfig = msgspec.field(default_factory=SimLidarConfig)
 
 
+Port = Annotated[int, msgspec.Meta(ge=1, le=65535)]
+
+
+class ServerConfig(_Strict):
+    """The control link (ZeroMQ): requests on a ROUTER, telemetry on a PUB."""
+
+    bind: str = "127.0.0.1"  # a robot on Wi-Fi sets its address or 0.0.0.0
+    control_port: Port = 7711
+    telemetry_port: Port = 7712
+    telemetry_hz: Annotated[float, msgspec.Meta(ge=5, le=50)] = 10.0
+    keys_dir: str = ""  # the robot's key pair; empty: <state_dir>/keys
+    authorized_keys_dir: str = ""  # station public keys; empty: <state_dir>/authorized_keys
+    heartbeat_s: Annotated[float, msgspec.Meta(gt=0, le=60)] = 1.0
+
+
 class Config(_Strict):
     state_dir: str = "/var/lib/robotd"
     survey: str = ""  # arena survey file; empty: the simulated arena's built-in survey
@@ -161,6 +176,15 @@ class Config(_Strict):
     drive: DriveConfig = msgspec.field(default_factory=DriveConfig)
     devices: DevicesConfig = msgspec.field(default_factory=DevicesConfig)
     sim: SimConfig = msgspec.field(default_factory=SimConfig)
+    server: ServerConfig = msgspec.field(default_factory=ServerConfig)
+
+    @property
+    def keys_dir(self) -> Path:
+        return Path(self.server.keys_dir or Path(self.state_dir) / "keys")
+
+    @property
+    def authorized_keys_dir(self) -> Path:
+        return Path(self.server.authorized_keys_dir or Path(self.state_dir) / "authorized_keys")
 
 
 class ConfigError(ValueError):

@@ -80,6 +80,22 @@ class Daemon:
         self.stats = SessionStats()
         self.last_error = ""
         self.on_record: list[Callable[[Record], None]] = []
+        # One sampler for the daemon's life: while idle the monitor drains it,
+        # so sensor rates and health are known before a session starts.
+        self.sampler = Sampler(
+            encoders=rig.encoders,
+            imu=rig.imu,
+            camera=rig.camera,
+            lidar=rig.lidar,
+            drive_state=self.arbiter.state,
+        )
+        self.rates: dict[str, float] = {}
+        self._camera_seq: tuple[int, int] | None = None  # (time, newest frame seq)
+        self.last_command_ns: int | None = None
+
+    @property
+    def recording(self) -> bool:
+        return self._session_task is not None and not self._session_task.done()
 
     # -- sessions -----------------------------------------------------------------
 
@@ -132,14 +148,7 @@ class Daemon:
         return recorder.manifest.id
 
     async def _session_loop(self, recorder: SessionRecorder) -> None:
-        rig = self.rig
-        sampler = Sampler(
-            encoders=rig.encoders,
-            imu=rig.imu,
-            camera=rig.camera,
-            lidar=rig.lidar,
-            drive_state=self.arbiter.state,
-        )
+        sampler = self.sampler
         period_ns = round(1e9 / self.cfg.session.rate_hz)
         t0, frame_offset = await self._first_tick()
         sampler.discard_until(t0 - period_ns)
@@ -171,6 +180,7 @@ class Daemon:
             frame = await self._frame_for_tick(last_seq, expected, period_ns, tick + late_ns)
             if frame is not None:
                 last_seq = frame.seq
+                self._camera_seq = (self.clock.now_ns(), frame.seq)
             t_rec = frame.t_ns if frame is not None else expected
             reached = await self._streams_at(sampler, t_rec)
             missed = self.rig.camera is not None and frame is None
@@ -260,6 +270,44 @@ class Daemon:
             await asyncio.sleep(self.cfg.session.durable_interval_s)
             await loop.run_in_executor(self._sync, recorder.sync)
 
+    # -- drive ------------------------------------------------------------------------
+
+    def drive(self, linear: float, angular: float) -> None:
+        now = self.clock.now_ns()
+        self.arbiter.command(linear, angular, now)  # raises EStopped
+        self.last_command_ns = now
+
+    # -- monitoring -----------------------------------------------------------------------
+
+    async def _monitor(self) -> None:
+        """Drain the sensors while idle and keep each one's achieved rate (1 s windows)."""
+        loop = asyncio.get_running_loop()
+        last_counts = dict(self.sampler.sample_counts)
+        last_t = self.clock.now_ns()
+        last_seq = self._camera_seq
+        next_rates = last_t + 1_000_000_000
+        while True:
+            await asyncio.sleep(0.2)
+            if not self.recording:
+                self.sampler.discard_until(self.clock.now_ns())
+            now = self.clock.now_ns()
+            if now < next_rates:
+                continue
+            if self.rig.camera is not None and not self.recording:
+                frame = await loop.run_in_executor(self._grab, self.rig.camera.latest)
+                if frame is not None:
+                    self._camera_seq = (now, frame.seq)
+            dt = (now - last_t) / 1e9
+            counts = dict(self.sampler.sample_counts)
+            rates = {k: (counts[k] - last_counts[k]) / dt for k in counts}
+            if self._camera_seq is not None and last_seq is not None:
+                frames = self._camera_seq[1] - last_seq[1]
+                span = (self._camera_seq[0] - last_seq[0]) / 1e9
+                rates["camera"] = frames / span if span > 0 else 0.0
+            self.rates = rates
+            last_counts, last_t, last_seq = counts, now, self._camera_seq
+            next_rates = now + 1_000_000_000
+
     # -- loops ------------------------------------------------------------------------
 
     async def _arbiter_loop(self) -> None:
@@ -291,17 +339,17 @@ class Daemon:
         record_label: str | None = None,
         duration_s: float | None = None,
         drive: DriveSource | None = None,
-        extra: list[Callable[[Daemon], Coroutine[None, None, None]]] | None = None,
+        extra: list[Callable[[], Coroutine[None, None, None]]] | None = None,
     ) -> int:
         loop = asyncio.get_running_loop()
         for sig in (signal.SIGTERM, signal.SIGINT):
             loop.add_signal_handler(sig, self.request_stop)
         self.recover()
-        tasks = [asyncio.create_task(self._arbiter_loop())]
+        tasks = [asyncio.create_task(self._arbiter_loop()), asyncio.create_task(self._monitor())]
         if self.notifier.watchdog_interval_s:
             tasks.append(asyncio.create_task(self._watchdog(self.notifier.watchdog_interval_s)))
         for start in extra or []:
-            tasks.append(asyncio.create_task(start(self)))
+            tasks.append(asyncio.create_task(start()))
         try:
             if record_label is not None:
                 sid = self.start_session(record_label)

@@ -97,6 +97,8 @@ class Sampler:
         self._enc = _Stream(n_channels)
         self._imu = _Stream(6)
         self._scans: list[LidarScan] = []
+        #: samples seen per stream since start, for the achieved rates in telemetry
+        self.sample_counts = {"encoders": 0, "imu": 0, "lidar": 0}
         self.devices: list[Device] = [d for d in (encoders, imu, camera, lidar) if d is not None]
 
     def poll(self) -> None:
@@ -104,11 +106,14 @@ class Sampler:
         if self.encoders is not None:
             b = self.encoders.read()
             self._enc.add(b.t_ns, b.counts.astype(np.float64))
+            self.sample_counts["encoders"] += len(b.t_ns)
         if self.imu is not None:
             i = self.imu.read()
             self._imu.add(i.t_ns, np.hstack([i.gyro, i.accel]))
+            self.sample_counts["imu"] += len(i.t_ns)
         if self.lidar is not None:
             for s in self.lidar.read():
+                self.sample_counts["lidar"] += 1
                 self._scans.append(
                     LidarScan(
                         t_start_ns=s.t_start_ns,

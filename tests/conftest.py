@@ -5,6 +5,7 @@ from __future__ import annotations
 import os
 import subprocess
 import sys
+from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
@@ -58,3 +59,116 @@ def nocam_config(tmp_path: Path) -> Path:
     p = tmp_path / "nocam.toml"
     p.write_text('[devices.camera]\nbackend = "none"\n')
     return p
+
+
+def free_port() -> int:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port: int = s.getsockname()[1]
+        return port
+
+
+class RobotLink:
+    """A real robotd process on loopback with fresh keys, and a station config for it."""
+
+    def __init__(self, root: Path, extra_args: tuple[str, ...] = ()) -> None:
+        self.root = root
+        self.state = root / "robot"
+        self.control_port = free_port()
+        self.telemetry_port = free_port()
+        self.station_keys = root / "station-keys"
+        self.data = root / "data"
+        r = robotd("keys", "init", "--sim", "--state-dir", str(self.state))
+        assert r.returncode == 0, r.stderr
+        r = station("keys", "init", "--keys-dir", str(self.station_keys))
+        assert r.returncode == 0, r.stderr
+        r = robotd(
+            "keys",
+            "authorize",
+            "--sim",
+            "--state-dir",
+            str(self.state),
+            str(self.station_keys / "station.key"),
+        )
+        assert r.returncode == 0, r.stderr
+        self.config = root / "station.toml"
+        self.config.write_text(
+            f'robot = "127.0.0.1"\ncontrol_port = {self.control_port}\n'
+            f"telemetry_port = {self.telemetry_port}\n"
+            f'robot_key = "{self.state / "keys" / "robot.key"}"\n'
+            f'keys_dir = "{self.station_keys}"\ndata_dir = "{self.data}"\n'
+        )
+        self.env = cli_env()
+        self.env["ODOMLAB_STATION_CONFIG"] = str(self.config)
+        self.log = open(root / "robotd.log", "w")  # noqa: SIM115 (closed in stop())
+        self.proc = subprocess.Popen(
+            [
+                sys.executable,
+                "-m",
+                "robot.cli",
+                "run",
+                "--sim",
+                "--state-dir",
+                str(self.state),
+                "--control-port",
+                str(self.control_port),
+                "--telemetry-port",
+                str(self.telemetry_port),
+                *extra_args,
+            ],
+            stdout=self.log,
+            stderr=subprocess.STDOUT,
+            text=True,
+            env=cli_env(),
+        )
+        self.wait_ready()
+
+    def station(self, *args: str, timeout: float = 60) -> subprocess.CompletedProcess[str]:
+        return subprocess.run(
+            [sys.executable, "-m", "station.cli", *args],
+            capture_output=True,
+            text=True,
+            timeout=timeout,
+            env=self.env,
+        )
+
+    def client(self, **kw: object) -> object:
+        from station.client import RobotClient
+        from station.config import load_station_config
+
+        return RobotClient(load_station_config(self.config, {}), **kw)  # type: ignore[arg-type]
+
+    def wait_ready(self, timeout: float = 30.0) -> None:
+        import time
+
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            if self.proc.poll() is not None:
+                raise AssertionError(f"robotd exited: {(self.root / 'robotd.log').read_text()}")
+            if self.station("status", "--json", "--timeout", "1").returncode == 0:
+                return
+        raise AssertionError("robotd never answered")
+
+    def stop(self) -> int:
+        import signal
+
+        if self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGTERM)
+            try:
+                self.proc.wait(timeout=15)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait()
+        self.log.close()
+        return self.proc.returncode
+
+
+@pytest.fixture
+def robot_link(tmp_path: Path) -> Iterator[RobotLink]:
+    link = RobotLink(tmp_path)
+    try:
+        yield link
+    finally:
+        link.stop()

@@ -15,6 +15,7 @@ for 30 fps on one core.
 from __future__ import annotations
 
 import math
+from typing import Any
 
 import cv2
 import numpy as np
@@ -89,9 +90,10 @@ class _Sheet:
     def sample(self, floor_xy: F32, texel_from_floor: F64) -> tuple[F32, F32]:
         """Premultiplied grey and coverage where rays through ``floor_xy`` meet the sheet."""
         m = cv2.transform(floor_xy, texel_from_floor[:2])
-        # A two-channel map needs no map2; the stubs do not know that.
+        # A two-channel map needs no map2; some OpenCV releases' stubs do not know that.
+        remap: Any = cv2.remap
         grey, cover = (
-            cv2.remap(t, m, None, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)  # type: ignore[call-overload]
+            remap(t, m, None, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
             for t in (self.grey, self.cover)
         )
         return np.asarray(grey, dtype=np.float32), np.asarray(cover, dtype=np.float32)

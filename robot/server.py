@@ -1,0 +1,321 @@
+"""The control server: ZeroMQ messages in, daemon calls out, nothing more.
+
+ROUTER for requests (several stations, several requests in flight each), PUB
+for telemetry. Both are CurveZMQ servers unless ``--insecure``: pyzmq's
+authenticator admits only station public keys found in the authorized-keys
+folder (re-read when it changes), so a station without an authorized key gets
+no reply and no telemetry. Every request is decoded and validated against its
+schema before anything acts on it; whatever a peer sends, it gets an error
+reply or is dropped, and the daemon stays up.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+from collections.abc import Awaitable, Callable
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import msgspec
+import zmq
+import zmq.asyncio
+from zmq.auth.asyncio import AsyncioAuthenticator
+
+from robot import session_store
+from robot.arbiter import EStopped
+from robot.config import config_to_dict
+from robot.recorder import DiskFull, SessionError
+from robot.telemetry import build_telemetry, drive_telemetry
+from shared import archive
+from shared.keys import init_keys, load_secret
+from shared.protocol import (
+    MAX_CHUNK_BYTES,
+    MAX_REQUEST_BYTES,
+    TELEMETRY_TOPIC,
+    ArchiveInfo,
+    ErrorCode,
+    ProtocolError,
+    Request,
+    decode_request,
+    encode,
+    error_reply,
+    ok_reply,
+    parse_args,
+)
+from shared.session import read_manifest
+
+if TYPE_CHECKING:
+    from robot.daemon import Daemon
+
+log = logging.getLogger("robotd.server")
+
+#: Ops answered at once on the event loop (drive commands must never queue
+#: behind a slow request); everything else runs as its own task.
+INLINE_OPS = {"status", "drive", "stop", "estop", "release", "config", "session_list"}
+AUTH_RELOAD_S = 2.0
+
+
+def robot_keys(daemon: Daemon) -> tuple[bytes, bytes]:
+    """The robot's key pair, created on first start (as sshd makes its host keys)."""
+    secret = daemon.cfg.keys_dir / "robot.key_secret"
+    if not secret.exists():
+        init_keys(daemon.cfg.keys_dir, "robot")
+        log.warning("created the robot's key pair in %s", daemon.cfg.keys_dir)
+    return load_secret(secret)
+
+
+def _keys_signature(folder: Path) -> tuple[tuple[str, float], ...]:
+    if not folder.is_dir():
+        return ()
+    return tuple(sorted((p.name, p.stat().st_mtime) for p in folder.glob("*.key")))
+
+
+class ControlServer:
+    def __init__(self, daemon: Daemon, *, insecure: bool = False) -> None:
+        self.daemon = daemon
+        self.insecure = insecure
+        self.ctx = zmq.asyncio.Context()
+        self._files = ThreadPoolExecutor(max_workers=1, thread_name_prefix="archive")
+        self._layouts: dict[str, archive.ArchiveLayout] = {}
+        self._tasks: set[asyncio.Task[None]] = set()
+        self.handlers: dict[str, Callable[[Any], Awaitable[Any]]] = {
+            "status": self._status,
+            "drive": self._drive,
+            "stop": self._stop,
+            "estop": self._estop,
+            "release": self._release,
+            "session_start": self._session_start,
+            "session_stop": self._session_stop,
+            "session_list": self._session_list,
+            "session_info": self._session_info,
+            "session_delete": self._session_delete,
+            "config": self._config,
+            "pull_open": self._pull_open,
+            "pull_chunk": self._pull_chunk,
+        }
+        self._telemetry_seq = 0
+
+    # -- sockets ---------------------------------------------------------------------
+
+    def _secure(self, sock: zmq.Socket[Any], public: bytes, secret: bytes) -> None:
+        sock.curve_server = True
+        sock.curve_publickey = public
+        sock.curve_secretkey = secret
+
+    def _sockets(self) -> tuple[zmq.asyncio.Socket, zmq.asyncio.Socket]:
+        srv = self.daemon.cfg.server
+        router = self.ctx.socket(zmq.ROUTER)
+        pub = self.ctx.socket(zmq.PUB)
+        if not self.insecure:
+            public, secret = robot_keys(self.daemon)
+            self._secure(router, public, secret)
+            self._secure(pub, public, secret)
+        ivl = round(srv.heartbeat_s * 1000)
+        for sock in (router, pub):
+            sock.setsockopt(zmq.LINGER, 0)
+            sock.setsockopt(zmq.HEARTBEAT_IVL, ivl)
+            sock.setsockopt(zmq.HEARTBEAT_TIMEOUT, 3 * ivl)
+            sock.setsockopt(zmq.HEARTBEAT_TTL, 3 * ivl)
+        # a peer that sends more than this is disconnected by ZeroMQ itself
+        router.setsockopt(zmq.MAXMSGSIZE, MAX_REQUEST_BYTES)
+        router.setsockopt(zmq.ROUTER_MANDATORY, 1)
+        router.setsockopt(zmq.SNDHWM, 64)
+        pub.setsockopt(zmq.SNDHWM, 16)
+        pub.setsockopt(zmq.MAXMSGSIZE, 1024)  # subscribers send only subscriptions
+        router.bind(f"tcp://{srv.bind}:{srv.control_port}")
+        pub.bind(f"tcp://{srv.bind}:{srv.telemetry_port}")
+        return router, pub
+
+    async def _auth_loop(self, auth: AsyncioAuthenticator) -> None:
+        folder = self.daemon.cfg.authorized_keys_dir
+        seen: tuple[tuple[str, float], ...] | None = None
+        while True:
+            sig = _keys_signature(folder)
+            if sig != seen:
+                auth.configure_curve(domain="*", location=str(folder))
+                if not sig:
+                    log.warning("no authorized station keys in %s: nobody can connect", folder)
+                else:
+                    log.info("%d authorized station key(s) in %s", len(sig), folder)
+                seen = sig
+            await asyncio.sleep(AUTH_RELOAD_S)
+
+    async def serve(self) -> None:
+        auth: AsyncioAuthenticator | None = None
+        tasks: list[asyncio.Task[None]] = []
+        if self.insecure:
+            log.warning("--insecure: the control link is NOT encrypted or authenticated")
+        else:
+            self.daemon.cfg.authorized_keys_dir.mkdir(parents=True, exist_ok=True)
+            auth = AsyncioAuthenticator(self.ctx)
+            auth.start()
+            tasks.append(asyncio.create_task(self._auth_loop(auth)))
+        router, pub = self._sockets()
+        srv = self.daemon.cfg.server
+        log.info(
+            "control link on tcp://%s:%d (telemetry :%d)",
+            srv.bind,
+            srv.control_port,
+            srv.telemetry_port,
+        )
+        tasks.append(asyncio.create_task(self._telemetry_loop(pub)))
+        try:
+            await self._request_loop(router)
+        finally:
+            for t in tasks + list(self._tasks):
+                t.cancel()
+            await asyncio.gather(*tasks, *self._tasks, return_exceptions=True)
+            router.close(0)
+            pub.close(0)
+            if auth is not None:
+                auth.stop()
+            self._files.shutdown(wait=False, cancel_futures=True)
+            self.ctx.term()
+
+    async def _telemetry_loop(self, pub: zmq.asyncio.Socket) -> None:
+        period = 1.0 / self.daemon.cfg.server.telemetry_hz
+        loop = asyncio.get_running_loop()
+        next_t = loop.time()
+        while True:
+            self._telemetry_seq += 1
+            msg = encode(build_telemetry(self.daemon, self._telemetry_seq))
+            await pub.send_multipart([TELEMETRY_TOPIC, msg])
+            next_t += period
+            await asyncio.sleep(max(0.0, next_t - loop.time()))
+
+    # -- requests ---------------------------------------------------------------------
+
+    async def _request_loop(self, router: zmq.asyncio.Socket) -> None:
+        while True:
+            frames = await router.recv_multipart(copy=True)
+            if len(frames) < 2:
+                continue  # no peer identity: nothing to answer to
+            peer, body = frames[0], frames[1:]
+            if len(body) != 1:
+                await self._send(
+                    router, [peer, error_reply(0, ErrorCode.BAD_MESSAGE, "a request is one frame")]
+                )
+                continue
+            try:
+                req = decode_request(body[0])
+            except ProtocolError as e:
+                await self._send(router, [peer, error_reply(0, e.code, e.message)])
+                continue
+            if req.op in INLINE_OPS:
+                await self._handle(router, peer, req)
+            else:
+                task = asyncio.create_task(self._handle(router, peer, req))
+                self._tasks.add(task)
+                task.add_done_callback(self._tasks.discard)
+
+    async def _send(self, router: zmq.asyncio.Socket, frames: list[bytes]) -> None:
+        try:
+            await router.send_multipart(frames, copy=False)
+        except zmq.ZMQError as e:
+            # the peer went away (ROUTER_MANDATORY) or its queue is full: drop the reply
+            log.debug("reply dropped: %s", e)
+
+    async def _handle(self, router: zmq.asyncio.Socket, peer: bytes, req: Request) -> None:
+        extra: list[bytes] = []
+        try:
+            args = parse_args(req)
+            result = await self.handlers[req.op](args)
+            if req.op == "pull_chunk":
+                result, data = result
+                extra = [data]
+            reply = ok_reply(req.id, result)
+        except ProtocolError as e:
+            reply = error_reply(req.id, e.code, e.message)
+        except EStopped as e:
+            reply = error_reply(req.id, ErrorCode.ESTOPPED, str(e))
+        except DiskFull as e:
+            reply = error_reply(req.id, ErrorCode.DISK_FULL, str(e))
+        except (SessionError, archive.ArchiveError) as e:
+            reply = error_reply(req.id, ErrorCode.CONFLICT, str(e))
+        except Exception as e:  # a bug must not take the daemon down: answer and log it
+            log.exception("internal error handling %s", req.op)
+            reply = error_reply(req.id, ErrorCode.INTERNAL, f"{type(e).__name__}: {e}")
+        await self._send(router, [peer, reply, *extra])
+
+    # -- handlers: each translates one op into daemon calls ------------------------------
+
+    async def _status(self, _args: Any) -> Any:
+        return msgspec.to_builtins(build_telemetry(self.daemon, self._telemetry_seq))
+
+    async def _drive(self, args: Any) -> Any:
+        self.daemon.drive(args.linear, args.angular)
+        return drive_telemetry(self.daemon)
+
+    async def _stop(self, _args: Any) -> Any:
+        self.daemon.arbiter.stop(self.daemon.clock.now_ns())
+        return drive_telemetry(self.daemon)
+
+    async def _estop(self, _args: Any) -> Any:
+        self.daemon.arbiter.estop(self.daemon.clock.now_ns())
+        log.warning("e-stop latched by the station")
+        return drive_telemetry(self.daemon)
+
+    async def _release(self, _args: Any) -> Any:
+        self.daemon.arbiter.release(self.daemon.clock.now_ns())
+        log.info("e-stop released")
+        return drive_telemetry(self.daemon)
+
+    async def _session_start(self, args: Any) -> Any:
+        sid = self.daemon.start_session(args.label)
+        return session_store.summary(read_manifest(self.daemon.sessions_dir / sid))
+
+    async def _session_stop(self, _args: Any) -> Any:
+        sid = await self.daemon.stop_session("requested")
+        if sid is None:
+            raise ProtocolError(ErrorCode.CONFLICT, "no session is recording")
+        return session_store.summary(read_manifest(self.daemon.sessions_dir / sid))
+
+    async def _session_list(self, _args: Any) -> Any:
+        return session_store.list_sessions(self.daemon.sessions_dir)
+
+    async def _session_info(self, args: Any) -> Any:
+        folder = session_store.session_folder(self.daemon.sessions_dir, args.id)
+        return msgspec.to_builtins(read_manifest(folder))
+
+    async def _session_delete(self, args: Any) -> Any:
+        session_store.delete_session(self.daemon.sessions_dir, args.id, self._recording_id())
+        self._layouts.pop(args.id, None)
+        return {"deleted": args.id}
+
+    async def _config(self, _args: Any) -> Any:
+        return config_to_dict(self.daemon.cfg)
+
+    def _recording_id(self) -> str | None:
+        rec = self.daemon.recorder
+        return rec.manifest.id if rec is not None and self.daemon.recording else None
+
+    def _servable(self, session_id: str) -> Path:
+        folder = session_store.session_folder(self.daemon.sessions_dir, session_id)
+        if session_id == self._recording_id():
+            raise ProtocolError(ErrorCode.CONFLICT, f"session {session_id} is still recording")
+        return folder
+
+    async def _pull_open(self, args: Any) -> Any:
+        folder = self._servable(args.id)
+        loop = asyncio.get_running_loop()
+        layout = await loop.run_in_executor(self._files, archive.archive_layout, folder)
+        digest = await loop.run_in_executor(self._files, archive.archive_sha256, layout)
+        self._layouts[args.id] = layout
+        return ArchiveInfo(id=args.id, size=layout.size, sha256=digest, name=f"{args.id}.tar")
+
+    async def _pull_chunk(self, args: Any) -> tuple[Any, bytes]:
+        layout = self._layouts.get(args.id)
+        loop = asyncio.get_running_loop()
+        if layout is None:  # e.g. the robot restarted since pull_open: the layout is stateless
+            folder = self._servable(args.id)
+            layout = await loop.run_in_executor(self._files, archive.archive_layout, folder)
+            self._layouts[args.id] = layout
+        if args.offset > layout.size:
+            raise ProtocolError(
+                ErrorCode.INVALID_ARGS, f"offset {args.offset} > size {layout.size}"
+            )
+        length = min(args.length, MAX_CHUNK_BYTES, layout.size - args.offset)
+        data = await loop.run_in_executor(self._files, layout.read, args.offset, length)
+        return {"offset": args.offset, "length": len(data)}, data

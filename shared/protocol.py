@@ -1,0 +1,245 @@
+"""The control link's messages: one place for every request, reply and telemetry field.
+
+Transport (see docs/protocol.md): ZeroMQ, CurveZMQ-encrypted by default.
+- Requests and replies: the station's DEALER talks to the robot's ROUTER. A
+  request is one frame, a msgpack map ``Request``; its reply is one frame
+  ``Reply``, plus, for ``pull_chunk`` only, a second frame with the raw bytes
+  (kept out of msgpack so that 1 MiB chunks are not copied twice). Several
+  requests may be in flight; replies carry the request's ``id``.
+- Telemetry: the robot's PUB sends two frames, the topic ``TELEMETRY_TOPIC``
+  and a msgpack ``Telemetry``, at ``server.telemetry_hz``.
+
+Every message carries the protocol version ``v``. Every request's ``args``
+is validated against the op's schema in ``OPS`` (msgspec: unknown fields,
+wrong types and out-of-range values are rejected) before anything acts on it.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Annotated, Any
+
+import msgspec
+
+PROTOCOL_VERSION = 1
+TELEMETRY_TOPIC = b"telemetry"
+#: Requests are small; anything larger is dropped by ZeroMQ (ZMQ_MAXMSGSIZE).
+MAX_REQUEST_BYTES = 64 * 1024
+#: The largest chunk a station may ask for in one pull_chunk.
+MAX_CHUNK_BYTES = 4 * 1024 * 1024
+
+SessionId = Annotated[str, msgspec.Meta(min_length=1, max_length=80)]
+
+
+class _Args(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
+    pass
+
+
+class NoArgs(_Args):
+    pass
+
+
+class DriveArgs(_Args):
+    linear: float  # m/s
+    angular: float  # rad/s
+
+
+class SessionStartArgs(_Args):
+    label: Annotated[str, msgspec.Meta(max_length=64)] = ""
+
+
+class SessionIdArgs(_Args):
+    id: SessionId
+
+
+class PullChunkArgs(_Args):
+    id: SessionId
+    offset: Annotated[int, msgspec.Meta(ge=0)]
+    length: Annotated[int, msgspec.Meta(ge=1, le=MAX_CHUNK_BYTES)]
+
+
+#: op name -> schema of its args. The reply's ``result`` is described beside each.
+OPS: dict[str, type[_Args]] = {
+    "status": NoArgs,  # -> Telemetry (as a map)
+    "drive": DriveArgs,  # -> DriveTelemetry after the command was applied
+    "stop": NoArgs,  # ramp down to standstill -> DriveTelemetry
+    "estop": NoArgs,  # latch the e-stop -> DriveTelemetry
+    "release": NoArgs,  # release the e-stop -> DriveTelemetry
+    "session_start": SessionStartArgs,  # -> SessionSummary of the new session
+    "session_stop": NoArgs,  # -> SessionSummary of the stopped session
+    "session_list": NoArgs,  # -> list[SessionSummary], oldest first
+    "session_info": SessionIdArgs,  # -> the session's manifest (a map)
+    "session_delete": SessionIdArgs,  # delete a closed session -> {"deleted": id}
+    "config": NoArgs,  # -> the robot's config in effect (a map)
+    "pull_open": SessionIdArgs,  # -> ArchiveInfo (computing the digest may take a while)
+    "pull_chunk": PullChunkArgs,  # -> {"offset", "length"} + a second frame of raw bytes
+}
+
+
+class ErrorCode:
+    """Stable error codes (strings on the wire); scripts may depend on them."""
+
+    BAD_MESSAGE = "bad_message"  # not msgpack, or not a request
+    BAD_VERSION = "bad_version"
+    UNKNOWN_OP = "unknown_op"
+    INVALID_ARGS = "invalid_args"
+    NOT_FOUND = "not_found"
+    CONFLICT = "conflict"  # e.g. already recording, session still recording
+    ESTOPPED = "estopped"
+    DISK_FULL = "disk_full"
+    INTERNAL = "internal"
+
+
+class Request(msgspec.Struct, forbid_unknown_fields=True):
+    v: int
+    id: int
+    op: str
+    args: dict[str, Any] = {}
+
+
+class ErrorInfo(msgspec.Struct):
+    code: str
+    message: str
+
+
+class Reply(msgspec.Struct, omit_defaults=True):
+    v: int
+    id: int
+    ok: bool
+    result: Any = None
+    error: ErrorInfo | None = None
+
+
+class SessionSummary(msgspec.Struct):
+    id: str
+    label: str
+    state: str
+    records: int
+    bytes: int
+    wall_clock_start: str
+    duration_s: float
+
+
+class ArchiveInfo(msgspec.Struct):
+    id: str
+    size: int
+    sha256: str
+    name: str  # suggested file name, "<id>.tar"
+
+
+class DriveTelemetry(msgspec.Struct):
+    cmd_linear: float
+    cmd_angular: float
+    linear: float
+    angular: float
+    left: float
+    right: float
+    estop: bool
+    deadman: bool
+    motors_set_ns: int  # monotonic time of the last motor set-point
+    last_command_age_s: float | None
+
+
+class SessionTelemetry(msgspec.Struct):
+    state: str  # "idle" | "recording"
+    id: str | None = None
+    label: str = ""
+    records: int = 0
+    late_ticks: int = 0
+    duration_s: float = 0.0
+    last_error: str = ""
+
+
+class SensorTelemetry(msgspec.Struct):
+    health: str
+    rate_hz: float
+
+
+class PoseTelemetry(msgspec.Struct):
+    t_ns: int
+    x: float
+    y: float
+    theta: float
+    source: str
+
+
+class Telemetry(msgspec.Struct):
+    v: int
+    seq: int
+    t_ns: int
+    session: SessionTelemetry
+    drive: DriveTelemetry
+    sensors: dict[str, SensorTelemetry]
+    disk_free_mb: float
+    pose: PoseTelemetry | None = None
+    warnings: list[str] = []
+
+
+class ProtocolError(ValueError):
+    def __init__(self, code: str, message: str) -> None:
+        super().__init__(message)
+        self.code = code
+        self.message = message
+
+
+_request_decoder = msgspec.msgpack.Decoder(Request)
+_reply_decoder = msgspec.msgpack.Decoder(Reply)
+_telemetry_decoder = msgspec.msgpack.Decoder(Telemetry)
+_encoder = msgspec.msgpack.Encoder()
+
+
+def encode(msg: msgspec.Struct) -> bytes:
+    return _encoder.encode(msg)
+
+
+def decode_request(frame: bytes) -> Request:
+    """Parse and version-check a request; raises ProtocolError with a stable code."""
+    try:
+        req = _request_decoder.decode(frame)
+    except msgspec.ValidationError as e:
+        raise ProtocolError(ErrorCode.BAD_MESSAGE, f"not a request: {e}") from None
+    except msgspec.DecodeError as e:
+        raise ProtocolError(ErrorCode.BAD_MESSAGE, f"not msgpack: {e}") from None
+    if req.v != PROTOCOL_VERSION:
+        raise ProtocolError(
+            ErrorCode.BAD_VERSION,
+            f"protocol version {req.v} not supported (this robot speaks {PROTOCOL_VERSION})",
+        )
+    if req.op not in OPS:
+        raise ProtocolError(ErrorCode.UNKNOWN_OP, f"unknown op {req.op!r}")
+    return req
+
+
+def parse_args(req: Request) -> Any:
+    """The request's args converted to its op's schema; raises ProtocolError(INVALID_ARGS)."""
+    try:
+        args = msgspec.convert(req.args, type=OPS[req.op])
+    except msgspec.ValidationError as e:
+        raise ProtocolError(ErrorCode.INVALID_ARGS, f"{req.op}: {e}") from None
+    for name in getattr(args, "__struct_fields__", ()):
+        value = getattr(args, name)
+        if isinstance(value, float) and not math.isfinite(value):
+            raise ProtocolError(ErrorCode.INVALID_ARGS, f"{req.op}: {name} must be finite")
+    return args
+
+
+def decode_reply(frame: bytes) -> Reply:
+    return _reply_decoder.decode(frame)
+
+
+def decode_telemetry(frame: bytes) -> Telemetry:
+    return _telemetry_decoder.decode(frame)
+
+
+def ok_reply(req_id: int, result: Any) -> bytes:
+    return encode(Reply(v=PROTOCOL_VERSION, id=req_id, ok=True, result=result))
+
+
+def error_reply(req_id: int, code: str, message: str) -> bytes:
+    return encode(
+        Reply(v=PROTOCOL_VERSION, id=req_id, ok=False, error=ErrorInfo(code=code, message=message))
+    )
+
+
+def request(req_id: int, op: str, **args: Any) -> bytes:
+    return encode(Request(v=PROTOCOL_VERSION, id=req_id, op=op, args=args))
