@@ -138,6 +138,41 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_simulate_charuco(args: argparse.Namespace) -> int:
+    """ChArUco images from the simulated camera, for ``station calibrate-camera``."""
+    from robot.devices.sim.camera_model import CameraModel
+    from robot.devices.sim.charuco import DEFAULT_SPEC, write_charuco_images
+
+    if args.count < 1:
+        raise ConfigError("simulate-charuco: --count must be at least 1")
+    if args.out.exists() and not args.out.is_dir():
+        raise ConfigError(f"{args.out}: exists and is not a folder")
+    args.sim = args.config is None
+    cfg = _config(args)
+    cam = cfg.sim.camera
+    dev = cfg.devices.camera
+    model = CameraModel.from_config(cam, dev.width, dev.height)
+    paths = write_charuco_images(
+        model,
+        args.out,
+        count=args.count,
+        seed=cfg.sim.seed,
+        supersample=cam.supersample,
+        noise_sigma=cam.noise_sigma,
+        jpeg_quality=dev.jpeg_quality,
+    )
+    print(
+        f"wrote {len(paths)} ChArUco images ({dev.width}x{dev.height}) into {args.out}; "
+        f"board {DEFAULT_SPEC.describe()} (the station's default)"
+    )
+    print(
+        f"the simulated camera: fx = fy = {cam.focal_px:g} px, principal point "
+        f"({(dev.width - 1) / 2:g}, {(dev.height - 1) / 2:g}), k1 = {cam.k1:g}, k2 = {cam.k2:g}"
+    )
+    print(f"calibrate with: station calibrate-camera {args.out} -o camera.json")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="robotd", description="odomlab robot daemon")
     p.add_argument("-v", "--verbose", action="store_true")
@@ -190,6 +225,16 @@ def build_parser() -> argparse.ArgumentParser:
     sim.add_argument("--out", type=Path, required=True, help="the session folder to create")
     sim.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     sim.set_defaults(func=cmd_simulate)
+
+    ch = sub.add_parser(
+        "simulate-charuco",
+        help="ChArUco board images from the simulated camera (for station calibrate-camera)",
+    )
+    ch.add_argument("--config", type=Path, help="robot config file (default: built-in sim)")
+    ch.add_argument("--out", type=Path, required=True, help="folder for the JPEG images")
+    ch.add_argument("--count", type=int, default=20, help="number of images (default 20)")
+    ch.add_argument("--seed", type=int, help="simulation seed (overrides sim.seed)")
+    ch.set_defaults(func=cmd_simulate_charuco)
     return p
 
 

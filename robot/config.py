@@ -63,6 +63,7 @@ class CameraConfig(_Strict):
     height: Annotated[int, msgspec.Meta(gt=0)] = 1080
     fps: Annotated[float, msgspec.Meta(gt=0, le=120)] = 30.0
     jpeg_quality: Annotated[int, msgspec.Meta(ge=10, le=100)] = 90
+    live_pose: bool = True  # find the robot's marker in each frame and publish its pose
 
 
 class MotorsConfig(_Strict):

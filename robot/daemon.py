@@ -27,6 +27,7 @@ from robot.clock import MonotonicClock
 from robot.config import Config, config_to_dict
 from robot.devices.base import Frame
 from robot.drive_source import DriveSource
+from robot.live_pose import LivePose
 from robot.recorder import (
     RecorderLimits,
     SessionError,
@@ -92,6 +93,15 @@ class Daemon:
         self.rates: dict[str, float] = {}
         self._camera_seq: tuple[int, int] | None = None  # (time, newest frame seq)
         self.last_command_ns: int | None = None
+        self.live_pose: LivePose | None = None
+        if rig.camera is not None and cfg.devices.camera.live_pose:
+            self.live_pose = LivePose(rig.survey)
+        self._pose = ThreadPoolExecutor(max_workers=1, thread_name_prefix="pose")
+
+    def _feed_pose(self, frame: Frame) -> None:
+        """Hand a frame to the live pose without waiting (a busy pose thread skips it)."""
+        if self.live_pose is not None:
+            self._pose.submit(self.live_pose.feed, frame)
 
     @property
     def recording(self) -> bool:
@@ -181,6 +191,7 @@ class Daemon:
             if frame is not None:
                 last_seq = frame.seq
                 self._camera_seq = (self.clock.now_ns(), frame.seq)
+                self._feed_pose(frame)
             t_rec = frame.t_ns if frame is not None else expected
             reached = await self._streams_at(sampler, t_rec)
             missed = self.rig.camera is not None and frame is None
@@ -280,7 +291,8 @@ class Daemon:
     # -- monitoring -----------------------------------------------------------------------
 
     async def _monitor(self) -> None:
-        """Drain the sensors while idle and keep each one's achieved rate (1 s windows)."""
+        """While idle: drain the sensors, look at the camera (5 Hz, for rates and the live
+        pose). Always: each sensor's achieved rate over 1 s windows."""
         loop = asyncio.get_running_loop()
         last_counts = dict(self.sampler.sample_counts)
         last_t = self.clock.now_ns()
@@ -290,13 +302,14 @@ class Daemon:
             await asyncio.sleep(0.2)
             if not self.recording:
                 self.sampler.discard_until(self.clock.now_ns())
+                if self.rig.camera is not None:
+                    frame = await loop.run_in_executor(self._grab, self.rig.camera.latest)
+                    if frame is not None:
+                        self._camera_seq = (self.clock.now_ns(), frame.seq)
+                        self._feed_pose(frame)
             now = self.clock.now_ns()
             if now < next_rates:
                 continue
-            if self.rig.camera is not None and not self.recording:
-                frame = await loop.run_in_executor(self._grab, self.rig.camera.latest)
-                if frame is not None:
-                    self._camera_seq = (now, frame.seq)
             dt = (now - last_t) / 1e9
             counts = dict(self.sampler.sample_counts)
             rates = {k: (counts[k] - last_counts[k]) / dt for k in counts}
@@ -373,4 +386,5 @@ class Daemon:
             self._io.shutdown(wait=True)
             self._grab.shutdown(wait=True)
             self._sync.shutdown(wait=True)
+            self._pose.shutdown(wait=True, cancel_futures=True)
         return 0

@@ -70,6 +70,10 @@ def build_telemetry(daemon: Daemon, seq: int) -> Telemetry:
     for name, s in sensors.items():
         if s.health != "ok":
             warnings.append(f"{name}: {s.health}")
+    pose = None
+    if daemon.live_pose is not None:
+        pose = daemon.live_pose.latest
+        warnings.extend(daemon.live_pose.warnings())
     session = session_telemetry(daemon)
     if session.last_error:
         warnings.append(f"recording stopped: {session.last_error}")
@@ -81,6 +85,6 @@ def build_telemetry(daemon: Daemon, seq: int) -> Telemetry:
         drive=drive,
         sensors=sensors,
         disk_free_mb=free,
-        pose=None,
+        pose=pose,
         warnings=warnings,
     )

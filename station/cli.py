@@ -169,6 +169,244 @@ def cmd_session(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_pull(args: argparse.Namespace) -> int:
+    """Download sessions; the JSON list is printed even when a later session fails."""
+    from rich.progress import (
+        BarColumn,
+        DownloadColumn,
+        Progress,
+        TextColumn,
+        TimeRemainingColumn,
+        TransferSpeedColumn,
+    )
+
+    from station import pull
+
+    if bool(args.ids) == bool(args.all):
+        raise ValueError("pull: give session ids or --all (not both)")
+    chunk_kib = args.chunk_kib if args.chunk_kib is not None else pull.DEFAULT_CHUNK_BYTES >> 10
+    window = args.window if args.window is not None else pull.DEFAULT_WINDOW
+    if not 1 <= chunk_kib <= pull.MAX_CHUNK_BYTES >> 10 or not 1 <= window <= 256:
+        raise ValueError(
+            f"pull: --chunk-kib must be 1..{pull.MAX_CHUNK_BYTES >> 10}, --window 1..256"
+        )
+    err = Console(stderr=True)
+    results: list[pull.PullResult] = []
+    with connect(args) as client:
+        dest = args.dest if args.dest is not None else client.cfg.data_path
+        ids = pull.pullable_sessions(client) if args.all else list(args.ids)
+        if not ids and not args.json:
+            err.print("pull: no closed sessions on the robot")
+        bar = Progress(
+            TextColumn("{task.description}"),
+            BarColumn(),
+            DownloadColumn(),
+            TransferSpeedColumn(),
+            TimeRemainingColumn(),
+            console=err,
+            disable=not err.is_terminal,
+        )
+        try:
+            with bar:
+                for sid in ids:
+                    task = bar.add_task(sid, total=None)
+
+                    def show(done: int, total: int, task: Any = task) -> None:
+                        bar.update(task, completed=done, total=total)
+
+                    r = pull.pull_session(
+                        client,
+                        sid,
+                        dest,
+                        chunk_bytes=chunk_kib << 10,
+                        window=window,
+                        delete_remote=args.delete_remote,
+                        progress=show,
+                    )
+                    results.append(r)
+                    if not args.json:
+                        resumed = f", resumed at {r.resumed_from / 1e6:.1f} MB" * bool(
+                            r.resumed_from
+                        )
+                        gone = ", deleted on the robot" * r.deleted_remote
+                        mbps = r.sent_bytes / 1e6 / max(r.transfer_s, 1e-9)
+                        print(
+                            f"pulled {sid}: {r.bytes / 1e6:.1f} MB at {mbps:.0f} MB/s "
+                            f"into {r.path}{resumed}{gone}"
+                        )
+        except OSError as e:  # the station's disk (full, read-only): what arrived is kept
+            if isinstance(e, FileNotFoundError | TimeoutError):  # main's own messages
+                raise
+            print(f"station: pull: {e} (pull again to resume)", file=sys.stderr)
+            return 2
+        finally:
+            if args.json:
+                print(pull.results_json(results))
+    return 0
+
+
+def cmd_drive(args: argparse.Namespace) -> int:
+    """Scripted driving with --pattern/--script, else keyboard teleop (station.teleop)."""
+    from station.drive_run import Terminated, check_speed_scale, load_segments, run_segments
+
+    scale = check_speed_scale(args.speed_scale)
+    try:
+        if args.pattern is not None or args.script is not None:
+            title, segments = load_segments(args.pattern, args.script)  # bad name/file: exit 2
+            with connect(args) as client:
+                return run_segments(
+                    client,
+                    title,
+                    segments,
+                    speed_scale=scale,
+                    record_label=args.record,
+                    console=console,
+                )
+        from station.teleop import TeleopError, run_teleop
+
+        if args.repeat_delay is not None and not 0 < args.repeat_delay <= 5:
+            raise ValueError(f"--repeat-delay must be > 0 and <= 5 s, got {args.repeat_delay}")
+        if not sys.stdin.isatty():
+            raise TeleopError("keyboard teleop needs a terminal (or use --pattern / --script)")
+        with connect(args) as client:
+            return run_teleop(
+                client,
+                console=console,
+                speed_scale=scale,
+                first_hold_s=args.repeat_delay,
+                record_label=args.record,
+            )
+    except Terminated as e:  # a signal in the instant before the run's own handling began
+        return 128 + e.signum
+
+
+def cmd_survey(args: argparse.Namespace) -> int:
+    """Check a survey file: exit 1 when it has errors (warnings alone pass)."""
+    from shared.survey import load_survey
+    from shared.survey_check import check_survey
+
+    if args.file.is_dir():
+        raise ValueError(f"{args.file}: is a folder, not a survey file")
+    survey = load_survey(args.file)  # a file that does not parse: one line, exit 2
+    problems = check_survey(survey)
+    errors = sum(p.severity == "error" for p in problems)
+    if args.json:
+        print(
+            json.dumps(
+                {
+                    "file": str(args.file),
+                    "ok": errors == 0,
+                    "floor_markers": len(survey.floor_markers),
+                    "robot_marker": survey.robot_marker.id,
+                    "problems": [p.to_json() for p in problems],
+                },
+                indent=2,
+            )
+        )
+    elif not problems:
+        print(
+            f"{args.file}: survey OK: {len(survey.floor_markers)} floor markers, "
+            f"robot marker id {survey.robot_marker.id}"
+        )
+    else:
+        warnings = len(problems) - errors
+        t = Table(title=f"{args.file}: {errors} errors, {warnings} warnings")
+        for col in ("severity", "marker", "problem"):
+            t.add_column(col)
+        for p in problems:
+            style = "red" if p.severity == "error" else "yellow"
+            t.add_row(p.severity, p.where, p.message, style=style)
+        console.print(t)
+    return 1 if errors else 0
+
+
+def cmd_markers(args: argparse.Namespace) -> int:
+    """Printable pages of the survey's markers at true scale."""
+    from shared.survey import load_survey
+    from station.marker_sheets import write_marker_sheets
+
+    if args.file.is_dir():
+        raise ValueError(f"{args.file}: is a folder, not a survey file")
+    survey = load_survey(args.file)
+    paths = write_marker_sheets(survey, args.out, fmt=args.format, dpi=args.dpi, paper=args.paper)
+    n = 1 + len(survey.floor_markers)
+    what = f"{len(paths)} pages" if args.format == "png" else str(paths[0])
+    print(f"wrote {n} markers ({survey.dictionary}) on {args.paper} into {args.out}: {what}")
+    print("print at 100 % (no 'fit to page') and check the 5 cm scale bar with a ruler")
+    return 0
+
+
+def cmd_calibrate_camera(args: argparse.Namespace) -> int:
+    """Intrinsics from ChArUco images; the table shows what each image contributed."""
+    from station.camera_calibration import (
+        DEFAULT_BOARD,
+        calibrate,
+        collect_images,
+        parse_board,
+        write_camera,
+    )
+
+    spec = parse_board(args.board) if args.board else DEFAULT_BOARD
+    if not args.out.parent.is_dir():  # before the slow part
+        raise ValueError(f"{args.out}: the folder {args.out.parent} does not exist")
+    paths = collect_images(args.images)
+    cal = calibrate(paths, spec, tangential=args.tangential, k3=args.k3)
+    write_camera(args.out, cal)
+    if args.json:
+        print(json.dumps(cal.to_json(), indent=2))
+        return 0
+    t = Table(title=f"ChArUco images (board {spec.describe()})")
+    for col in ("image", "corners", "rms px", "note"):
+        t.add_column(col)
+    for r in cal.images:
+        rms = f"{r.rms_px:.3f}" if r.rms_px is not None else "-"
+        style = "" if r.used and not r.note else "yellow"
+        t.add_row(Path(r.file).name, str(r.corners), rms, r.note, style=style)
+    console.print(t)
+    K, d, sd = cal.K, cal.dist, cal.std
+    print(f"fx {K[0, 0]:.2f} ± {sd['fx']:.2f} px, fy {K[1, 1]:.2f} ± {sd['fy']:.2f} px")
+    print(
+        f"principal point ({K[0, 2]:.2f} ± {sd['cx']:.2f}, {K[1, 2]:.2f} ± {sd['cy']:.2f}) px "
+        f"(image centre ({(cal.width - 1) / 2:g}, {(cal.height - 1) / 2:g}))"
+    )
+    names = ("k1", "k2", "p1", "p2", "k3")  # OpenCV's order; std has only the fitted ones
+    print("distortion " + ", ".join(f"{n} {d[k]:+.5f}" for k, n in enumerate(names) if n in sd))
+    print(
+        f"RMS reprojection error {cal.rms_px:.3f} px over {cal.images_used} of "
+        f"{len(cal.images)} images, {cal.corners_used} corners"
+    )
+    err = Console(stderr=True)
+    for w in cal.warnings:
+        err.print(f"[yellow]warning:[/yellow] {w}", highlight=False, markup=True)
+    print(f"wrote {args.out}")
+    return 0
+
+
+def cmd_evaluate(args: argparse.Namespace) -> int:
+    """An estimate against the ground truth (TUM files): ATE, RPE, drift, heading error."""
+    from shared.trajectory import read_tum
+    from station.evaluation import evaluate, evaluation_table
+
+    gt = read_tum(args.gt)  # a malformed line: "file:line: ...", exit 2
+    est = read_tum(args.est)
+    ev = evaluate(
+        gt,
+        est,
+        align=args.align,
+        max_diff_s=args.max_diff,
+        rpe_delta=args.rpe_delta,
+        rpe_unit=args.rpe_unit,
+    )
+    if args.json:
+        print(json.dumps(ev.to_json(), indent=2))
+        return 0
+    console.print(evaluation_table(ev, title=f"{args.est} against {args.gt}"))
+    err = Console(stderr=True)
+    for w in ev.warnings:
+        err.print(f"[yellow]warning:[/yellow] {w}", highlight=False, markup=True)
+    return 0
+
+
 # -- parser -------------------------------------------------------------------------------
 
 
@@ -212,6 +450,128 @@ def build_parser() -> argparse.ArgumentParser:
         if name == "info":
             s.add_argument("id", metavar="ID")
     ses.set_defaults(func=cmd_session)
+
+    from station.groundtruth.command import add_parser as add_groundtruth
+
+    add_groundtruth(sub)
+
+    pl = sub.add_parser("pull", help="download sessions from the robot (resumable, verified)")
+    add_link_args(pl)
+    pl.add_argument("ids", nargs="*", metavar="ID", help="session ids")
+    pl.add_argument("--all", action="store_true", help="every closed or recovered session")
+    pl.add_argument("--dest", type=Path, help="data folder (default: the config's data_dir)")
+    pl.add_argument(
+        "--delete-remote",
+        action="store_true",
+        help="delete each session on the robot once its local copy is verified and unpacked",
+    )
+    pl.add_argument("--json", action="store_true", help="print a JSON list of the results")
+    pl.add_argument("--chunk-kib", type=int, help="chunk size in KiB (default 1024)")
+    pl.add_argument("--window", type=int, help="chunk requests in flight (default 8)")
+    pl.set_defaults(func=cmd_pull)
+
+    sv = sub.add_parser("survey", help="arena survey files")
+    svsub = sv.add_subparsers(dest="survey_command", required=True)
+    svc = svsub.add_parser("check", help="find duplicate ids, overlaps, bad corners")
+    svc.add_argument("file", type=Path, metavar="FILE", help="the survey (TOML)")
+    svc.add_argument("--json", action="store_true", help="print one JSON object")
+    sv.set_defaults(func=cmd_survey)
+
+    mk = sub.add_parser("markers", help="printable marker pages at true scale (PNG or PDF)")
+    mk.add_argument("file", type=Path, metavar="FILE", help="the survey (TOML)")
+    mk.add_argument("--out", type=Path, required=True, metavar="DIR", help="folder for the pages")
+    mk.add_argument("--dpi", type=float, default=300, help="PNG resolution (default 300)")
+    mk.add_argument("--format", choices=("png", "pdf"), default="png")
+    mk.add_argument("--paper", choices=("a4", "letter"), default="a4")
+    mk.set_defaults(func=cmd_markers)
+
+    cc = sub.add_parser(
+        "calibrate-camera", help="camera intrinsics from ChArUco board images (writes JSON)"
+    )
+    cc.add_argument(
+        "images", nargs="+", type=Path, metavar="IMAGES_OR_DIR", help="images, or folders of them"
+    )
+    cc.add_argument(
+        "--board",
+        metavar="SQUARES_X,SQUARES_Y,SQUARE_M,MARKER_M,DICT[,FIRST_ID]",
+        help="the board (default 7,5,0.04,0.03,DICT_4X4_50,15; FIRST_ID defaults to 0 when given)",
+    )
+    cc.add_argument("-o", "--out", type=Path, required=True, help="the camera file to write")
+    cc.add_argument("--tangential", action="store_true", help="also fit p1, p2")
+    cc.add_argument("--k3", action="store_true", help="also fit k3")
+    cc.add_argument("--json", action="store_true", help="print the result as JSON")
+    cc.set_defaults(func=cmd_calibrate_camera)
+
+    dr = sub.add_parser(
+        "drive",
+        help="drive the robot: keyboard teleop, or a built-in pattern / a script",
+        description="Without --pattern/--script: keyboard teleop (the key map is shown on "
+        "screen; hold a key to drive, release it to stop; e = e-stop, g = release, "
+        "r = record on/off, Esc or Ctrl-C = quit).",
+    )
+    add_link_args(dr)
+    how = dr.add_mutually_exclusive_group()
+    how.add_argument(
+        "--pattern", metavar="NAME", help="a built-in pattern: square, figure8, umbmark_cw, ..."
+    )
+    how.add_argument("--script", type=Path, metavar="FILE", help="a TOML file of [[segments]]")
+    dr.add_argument(
+        "--speed-scale",
+        type=float,
+        default=1.0,
+        metavar="F",
+        help="speed factor; patterns/scripts keep their path (durations / F); teleop's start speed",
+    )
+    dr.add_argument("--record", metavar="LABEL", help="record a session for the whole run")
+    dr.add_argument(
+        "--repeat-delay",
+        type=float,
+        metavar="S",
+        help="teleop: how long a first key press counts as held before its auto-repeat "
+        "(default 0.6 s; raise it if your terminal's initial repeat delay is longer)",
+    )
+    dr.set_defaults(func=cmd_drive)
+
+    from station import evaluation as evl
+
+    ev = sub.add_parser(
+        "evaluate",
+        help="compare an odometry estimate with the ground truth (TUM files): ATE, RPE, drift",
+        description="Poses are paired by nearest timestamp within --max-diff, the estimate is "
+        "aligned once (--align), and every metric is computed on the aligned pairs. The "
+        "evaluation is planar: z and any roll/pitch in the files are ignored.",
+    )
+    ev.add_argument("gt", type=Path, metavar="GT_FILE", help="the ground truth (TUM)")
+    ev.add_argument("est", type=Path, metavar="EST_FILE", help="the estimate (TUM)")
+    ev.add_argument(
+        "--align",
+        choices=evl.ALIGNMENTS,
+        default="se2",
+        help="none; origin (first matched poses made equal); se2 (least-squares rotation "
+        "+ translation, the ATE's usual alignment; default)",
+    )
+    ev.add_argument(
+        "--max-diff",
+        type=float,
+        default=evl.DEFAULT_MAX_DIFF_S,
+        metavar="S",
+        help=f"largest time difference of a matched pair (default {evl.DEFAULT_MAX_DIFF_S:g} s)",
+    )
+    ev.add_argument(
+        "--rpe-delta",
+        type=float,
+        default=evl.DEFAULT_RPE_DELTA,
+        metavar="D",
+        help=f"RPE pair spacing (default {evl.DEFAULT_RPE_DELTA:g}, in --rpe-unit)",
+    )
+    ev.add_argument(
+        "--rpe-unit",
+        choices=evl.RPE_UNITS,
+        default=evl.DEFAULT_RPE_UNIT,
+        help="m: metres driven along the ground truth (evo's --delta_unit m); s: seconds",
+    )
+    ev.add_argument("--json", action="store_true", help="print one JSON object")
+    ev.set_defaults(func=cmd_evaluate)
     return p
 
 

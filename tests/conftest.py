@@ -172,3 +172,13 @@ def robot_link(tmp_path: Path) -> Iterator[RobotLink]:
         yield link
     finally:
         link.stop()
+
+
+@pytest.fixture(scope="module")
+def module_link(tmp_path_factory: pytest.TempPathFactory) -> Iterator[RobotLink]:
+    """One robotd for a whole test module, for tests that leave it as they found it."""
+    link = RobotLink(tmp_path_factory.mktemp("link"))
+    try:
+        yield link
+    finally:
+        link.stop()

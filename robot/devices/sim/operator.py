@@ -1,9 +1,11 @@
 """A simulated person at the keyboard, for long simulated data sets.
 
-It drives like the paper's collection runs: forward and backward, curves and
-turns on the spot, at random, and steers back inside the arena using what a
-person sees (the true pose). Only the offline simulation and the daemon's
-``--drive random`` use it; scripted patterns are open loop.
+It drives like the paper's collection runs, at random: it picks a spot
+anywhere in the arena and drives there (at up to the robot's top speed on the
+straights, slowing down to arrive, forward or backward), and in between turns
+on the spot, swings along curves or pauses. It steers using what a person
+sees, the true pose. Only ``--drive random`` uses it; scripted patterns are
+open loop.
 """
 
 from __future__ import annotations
@@ -25,67 +27,69 @@ class RandomWalkOperator:
         seed: int,
         max_linear: float,
         max_angular: float,
-        margin: float = 0.4,
+        margin: float = 0.35,
     ) -> None:
         self._world = world
         self._rng = np.random.default_rng([seed, 23])
         self._max_v = max_linear
         self._max_w = max_angular
         self._box = (margin, arena.width - margin, margin, arena.height - margin)
-        self._cmd = (0.0, 0.0)
+        self._mode = "pause"
         self._until_ns = 0
+        self._goal = (0.0, 0.0)
+        self._speed = 0.0
+        self._backward = False
+        self._cmd = (0.0, 0.0)
 
-    def _inside(self, x: float, y: float, slack: float = 0.0) -> bool:
+    def _new_move(self, t_ns: int) -> None:
+        rng = self._rng
+        x0, x1, y0, y1 = self._box
+        mode = str(rng.choice(["goto", "spin", "curve", "pause"], p=[0.6, 0.2, 0.15, 0.05]))
+        self._mode = mode
+        if mode == "goto":
+            self._goal = (float(rng.uniform(x0, x1)), float(rng.uniform(y0, y1)))
+            self._speed = float(rng.uniform(0.25, 1.0)) * self._max_v
+            self._backward = bool(rng.random() < 0.25)
+            dur = 12.0
+        elif mode == "spin":
+            self._cmd = (
+                0.0,
+                float(rng.choice([-1, 1])) * float(rng.uniform(0.5, 1.0)) * self._max_w,
+            )
+            dur = float(rng.uniform(0.8, 2.5))
+        elif mode == "curve":
+            v = float(rng.uniform(0.15, 0.4))
+            self._cmd = (v, float(rng.uniform(-1.5, 1.5)))
+            dur = float(rng.uniform(1.0, 2.5))
+        else:
+            self._cmd = (0.0, 0.0)
+            dur = float(rng.uniform(0.3, 1.0))
+        self._until_ns = t_ns + round(dur * 1e9)
+
+    def _inside(self, x: float, y: float, slack: float) -> bool:
         x0, x1, y0, y1 = self._box
         return x0 - slack <= x <= x1 + slack and y0 - slack <= y <= y1 + slack
 
-    def _rollout_ok(self, x: float, y: float, th: float, v: float, w: float, dur: float) -> bool:
-        # the operator's guess of where the move ends (no slip: people guess optimistically)
-        for k in range(1, 11):
-            t = dur * k / 10
-            if abs(w) > 1e-6:
-                xe = x + v / w * (math.sin(th + w * t) - math.sin(th))
-                ye = y - v / w * (math.cos(th + w * t) - math.cos(th))
-            else:
-                xe, ye = x + v * t * math.cos(th), y + v * t * math.sin(th)
-            if not self._inside(xe, ye):
-                return False
-        return True
-
-    def _choose(self, x: float, y: float, th: float) -> tuple[float, float, float]:
-        rng = self._rng
-        for _ in range(30):
-            kind = rng.choice(
-                ["forward", "backward", "arc", "spin", "pause"], p=[0.3, 0.15, 0.3, 0.2, 0.05]
-            )
-            dur = float(rng.uniform(0.8, 3.0))
-            v = float(rng.uniform(0.1, self._max_v))
-            if kind == "forward":
-                cmd = (v, 0.0)
-            elif kind == "backward":
-                cmd = (-0.6 * v, 0.0)
-            elif kind == "arc":
-                cmd = (v * float(rng.choice([1, -1], p=[0.8, 0.2])), float(rng.uniform(-1.5, 1.5)))
-            elif kind == "spin":
-                cmd = (0.0, float(rng.choice([1, -1])) * float(rng.uniform(0.5, self._max_w)))
-            else:
-                cmd = (0.0, 0.0)
-                dur = float(rng.uniform(0.3, 1.0))
-            if self._rollout_ok(x, y, th, cmd[0], cmd[1], dur):
-                return cmd[0], cmd[1], dur
-        # nothing fits: face the centre of the arena and go
-        x0, x1, y0, y1 = self._box
-        bearing = math.atan2((y0 + y1) / 2 - y, (x0 + x1) / 2 - x)
-        err = math.remainder(bearing - th, math.tau)
-        if abs(err) > 0.3:
-            return 0.0, math.copysign(1.2, err), abs(err) / 1.2
-        return 0.25, 0.0, 1.0
-
     def command(self, t_ns: int) -> tuple[float, float]:
         p = self._world.pose_at(t_ns)
-        leaving = not self._inside(p.x, p.y, slack=0.1)
-        if t_ns >= self._until_ns or leaving:
-            v, w, dur = self._choose(p.x, p.y, p.theta)
-            self._cmd = (v, w)
-            self._until_ns = t_ns + round(dur * 1e9)
-        return self._cmd
+        if t_ns >= self._until_ns:
+            self._new_move(t_ns)
+        if self._mode != "goto" and not self._inside(p.x, p.y, 0.05):
+            # a curve or a spin took it too near a wall: go back towards the middle
+            x0, x1, y0, y1 = self._box
+            self._mode, self._goal = "goto", ((x0 + x1) / 2, (y0 + y1) / 2)
+            self._speed, self._backward = 0.25, False
+            self._until_ns = t_ns + 8_000_000_000
+        if self._mode != "goto":
+            return self._cmd
+        dx, dy = self._goal[0] - p.x, self._goal[1] - p.y
+        dist = math.hypot(dx, dy)
+        if dist < 0.05:
+            self._until_ns = t_ns  # arrived: next move
+            return (0.0, 0.0)
+        heading = p.theta + (math.pi if self._backward else 0.0)
+        err = math.remainder(math.atan2(dy, dx) - heading, math.tau)
+        w = max(-self._max_w, min(self._max_w, 3.0 * err))
+        # turn first, then drive, slowing down to arrive
+        v = self._speed * max(0.0, math.cos(err)) ** 4 * min(1.0, dist / 0.4)
+        return (-v if self._backward else v, w)

@@ -1,0 +1,1 @@
+"""Ground truth on the station: session calibration, tracking, outputs, the paper's method."""

@@ -1,0 +1,151 @@
+"""From per-frame detections to a ground-truth track: outliers out, short gaps filled.
+
+Every row says how its pose was obtained:
+- ``status``: ``detected`` (this frame's marker), ``interpolated`` (a short gap,
+  at most ``max_gap_s``, filled linearly between the detections around it) or
+  ``missing`` (a longer gap: no pose);
+- ``detection``: what the detector did in this frame: ``found``, ``not_found``
+  or ``rejected`` (found, but implying a speed or turn rate the robot cannot
+  reach: an outlier).
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import numpy.typing as npt
+
+F64 = npt.NDArray[np.float64]
+
+#: How many consecutive detections that agree with each other but not with the
+#: last accepted one make a new start (the last accepted one was the outlier).
+RESEED_AFTER = 3
+
+
+@dataclass(frozen=True)
+class TrackOptions:
+    max_gap_s: float = 0.5
+    max_speed: float = 1.5  # m/s: faster than any command the robot accepts, with margin
+    max_turn_rate: float = 8.0  # rad/s
+    slack_m: float = 0.01  # allowed on top of speed x time (detection noise)
+
+
+@dataclass(frozen=True)
+class Track:
+    t_ns: npt.NDArray[np.int64]
+    x: F64
+    y: F64
+    theta: F64
+    status: list[str]
+    detection: list[str]
+    sigma_xy: F64  # m, an estimate (see ``track``)
+    sigma_theta: F64  # rad
+
+    def coverage(self) -> dict[str, float]:
+        n = max(len(self.status), 1)
+        return {
+            s: sum(v == s for v in self.status) / n for s in ("detected", "interpolated", "missing")
+        }
+
+
+def _plausible(
+    a: tuple[int, float, float, float], b: tuple[int, float, float, float], opts: TrackOptions
+) -> bool:
+    dt = abs(b[0] - a[0]) / 1e9
+    dist = math.hypot(b[1] - a[1], b[2] - a[2])
+    turn = abs(math.remainder(b[3] - a[3], math.tau))
+    return dist <= opts.max_speed * dt + opts.slack_m and turn <= opts.max_turn_rate * dt + 0.02
+
+
+def track(
+    t_ns: npt.NDArray[np.int64],
+    measurements: list[tuple[float, float, float, float] | None],
+    *,
+    sigma_corner_m: float,
+    marker_half_diagonal_m: float,
+    opts: TrackOptions,
+) -> Track:
+    """``measurements``: per frame (x, y, theta, corner misfit rms) or None.
+
+    Uncertainty (an estimate, stated as such): a detected pose's centre is the
+    mean of 4 corners, each off by about sqrt(sigma_corner^2 + rms^2), where
+    sigma_corner is the calibration's held-out residual; heading from corners
+    at the marker's half diagonal. Interpolated rows add a quarter of the
+    distance the robot moved across the gap, largest mid-gap.
+    """
+    n = len(t_ns)
+    detection = ["not_found"] * n
+    accepted: list[int] = []
+    pending: list[int] = []
+    for i, m in enumerate(measurements):
+        if m is None:
+            continue
+        cur = (int(t_ns[i]), m[0], m[1], m[2])
+        detection[i] = "found"
+        if not accepted:
+            accepted.append(i)
+            continue
+        last = accepted[-1]
+        lm = measurements[last]
+        assert lm is not None
+        if _plausible((int(t_ns[last]), lm[0], lm[1], lm[2]), cur, opts):
+            accepted.append(i)
+            pending = []
+            continue
+        detection[i] = "rejected"
+        pending.append(i)
+        # several detections agree with each other but not with the last one: that one was wrong
+        if (
+            len(pending) >= RESEED_AFTER
+            and all(
+                _plausible(
+                    (int(t_ns[a]), *measurements[a][:3]),  # type: ignore[index]
+                    (int(t_ns[b]), *measurements[b][:3]),  # type: ignore[index]
+                    opts,
+                )
+                for a, b in itertools.pairwise(pending)
+            )
+        ):
+            detection[last] = "rejected"
+            accepted.pop()
+            for p in pending:
+                detection[p] = "found"
+            accepted.extend(pending)
+            pending = []
+    x = np.full(n, np.nan)
+    y = np.full(n, np.nan)
+    th = np.full(n, np.nan)
+    sxy = np.full(n, np.nan)
+    sth = np.full(n, np.nan)
+    status = ["missing"] * n
+    for i in accepted:
+        m = measurements[i]
+        assert m is not None
+        x[i], y[i], th[i] = m[0], m[1], m[2]
+        corner = math.hypot(sigma_corner_m, m[3])
+        sxy[i] = corner / 2.0
+        sth[i] = corner / (marker_half_diagonal_m * 2.0)
+        status[i] = "detected"
+    # fill short gaps between consecutive accepted detections
+    for a, b in itertools.pairwise(accepted):
+        if b - a <= 1:
+            continue
+        gap_s = (t_ns[b] - t_ns[a]) / 1e9
+        if gap_s > opts.max_gap_s:
+            continue
+        dth = math.remainder(th[b] - th[a], math.tau)
+        moved = math.hypot(x[b] - x[a], y[b] - y[a])
+        for i in range(a + 1, b):
+            f = (t_ns[i] - t_ns[a]) / (t_ns[b] - t_ns[a])
+            x[i] = x[a] + f * (x[b] - x[a])
+            y[i] = y[a] + f * (y[b] - y[a])
+            th[i] = th[a] + f * dth
+            hump = 1.0 - abs(2.0 * f - 1.0)
+            sxy[i] = max(sxy[a], sxy[b]) + 0.25 * moved * hump
+            sth[i] = max(sth[a], sth[b]) + 0.25 * abs(dth) * hump
+            status[i] = "interpolated"
+    th = np.where(np.isnan(th), th, np.remainder(th + math.pi, math.tau) - math.pi)
+    return Track(np.asarray(t_ns, np.int64), x, y, th, status, detection, sxy, sth)
