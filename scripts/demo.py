@@ -4,8 +4,11 @@
 2. ``robotd`` on the simulated rig, bound to loopback;
 3. ``station drive --script examples/demo-path.toml --record demo``: about a
    minute of scripted driving while the robot records a session;
-4. ``station pull --all``: the archive is downloaded, verified (SHA-256) and unpacked;
-5. ``station inspect`` on the local copy.
+   (after a short UMBmark square, the session the kinematics are calibrated on);
+4. ``station pull --all``: the archives are downloaded, verified (SHA-256) and unpacked;
+5. ``station inspect`` on the local copies;
+6. ``station process``: ground truth from the overhead camera, every odometry
+   method, the evaluation, and ``report.html``.
 
 Every process it starts is stopped on exit, Ctrl-C included.
 """

@@ -13,6 +13,9 @@ from pathlib import Path
 
 def write_atomic(path: Path, data: bytes) -> None:
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    umask = os.umask(0)
+    os.umask(umask)
+    os.fchmod(fd, 0o666 & ~umask)  # mkstemp's 0600 is for secrets; these are ordinary files
     try:
         with os.fdopen(fd, "wb") as f:
             f.write(data)

@@ -407,6 +407,13 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_odometry(args: argparse.Namespace) -> int:
+    """A session's odometry by one method (TUM with -o, else a summary); --list the methods."""
+    from station.odometry.command import run
+
+    return run(args)
+
+
 # -- parser -------------------------------------------------------------------------------
 
 
@@ -454,6 +461,10 @@ def build_parser() -> argparse.ArgumentParser:
     from station.groundtruth.command import add_parser as add_groundtruth
 
     add_groundtruth(sub)
+
+    from station.report.command import add_parser as add_process
+
+    add_process(sub)
 
     pl = sub.add_parser("pull", help="download sessions from the robot (resumable, verified)")
     add_link_args(pl)
@@ -572,6 +583,36 @@ def build_parser() -> argparse.ArgumentParser:
     )
     ev.add_argument("--json", action="store_true", help="print one JSON object")
     ev.set_defaults(func=cmd_evaluate)
+
+    od = sub.add_parser(
+        "odometry",
+        help="odometry from a session's sensors by one method (TUM trajectory or summary)",
+        description="Each method gives one pose per record, at the record times, starting at "
+        "the origin. Parameters default to the session's robot config; override them with "
+        "--params FILE (flat TOML: name = value). --list shows the methods; --list --method "
+        "NAME its parameters.",
+    )
+    od.add_argument("source", nargs="?", type=Path, metavar="SOURCE", help="a session folder")
+    od.add_argument("--method", metavar="NAME", help="the odometry method (see --list)")
+    od.add_argument("--list", action="store_true", help="list the methods and exit")
+    od.add_argument("-o", "--out", type=Path, metavar="FILE.tum", help="write the trajectory")
+    od.add_argument("--params", type=Path, metavar="FILE", help="parameter overrides (TOML)")
+    od.add_argument(
+        "--calibration-session",
+        type=Path,
+        metavar="DIR",
+        help="calibrated: fit to this session (its simulation truth, or --calibration-gt)",
+    )
+    od.add_argument(
+        "--calibration-gt", type=Path, metavar="FILE.tum", help="the calibration's ground truth"
+    )
+    od.add_argument(
+        "--save-calibration",
+        type=Path,
+        metavar="FILE.toml",
+        help="save the fitted parameters (a --params file for later runs)",
+    )
+    od.set_defaults(func=cmd_odometry)
     return p
 
 

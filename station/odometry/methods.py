@@ -1,0 +1,110 @@
+"""The registry of odometry methods: name, one-line description, parameters, function.
+
+``station odometry --list`` and the comparison report enumerate
+:data:`METHODS`; each entry runs as ``method.run(data)`` (the session's
+defaults) or ``method.run(data, method.params_for(data, overrides))`` and
+gives one pose per record, at the record times, starting at the origin.
+``calibrated`` alone needs parameters from a fit first
+(``calibrated.fit(...).params``, or a saved params file): without them it
+refuses rather than quietly being ``rotary``.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any, Generic
+
+from shared.trajectory import Trajectory
+from station.odometry.calibrated import CalibratedParams, calibrated
+from station.odometry.ekf import EkfParams, ekf
+from station.odometry.encoder_gyro import (
+    OpticalGyroParams,
+    RotaryGyroParams,
+    optical_gyro,
+    rotary_gyro,
+)
+from station.odometry.imu import ImuParams, imu_only
+from station.odometry.kinematics import OpticalParams, RotaryParams, optical, rotary
+from station.odometry.params import P, make_params
+from station.odometry.source import OdometryError, OdometryInput
+
+
+@dataclass(frozen=True)
+class Method(Generic[P]):
+    name: str
+    description: str
+    params: type[P]
+    fn: Callable[[OdometryInput, P], Trajectory]
+
+    def params_for(
+        self, data: OdometryInput | None, overrides: dict[str, Any] | None = None, source: str = ""
+    ) -> P:
+        """Defaults, then the session's config, then ``overrides`` (from ``source``)."""
+        return make_params(self.params, data, overrides, source or "<params>")
+
+    def run(self, data: OdometryInput, params: P | None = None) -> Trajectory:
+        return self.fn(data, params if params is not None else self.params_for(data))
+
+
+_OPTICAL_SIGN = (
+    "optical counts have no direction: each track's sign is its drive set-point's "
+    "(a zero set-point keeps the previous sign), lagged by sign_lag_s as the motor is"
+)
+
+METHODS: dict[str, Method[Any]] = {
+    m.name: m
+    for m in (
+        Method(
+            "rotary",
+            "track kinematics from the rotary (signed quadrature) encoders, physical track width",
+            RotaryParams,
+            rotary,
+        ),
+        Method(
+            "optical",
+            f"track kinematics from the optical encoders; {_OPTICAL_SIGN}",
+            OpticalParams,
+            optical,
+        ),
+        Method(
+            "imu",
+            "purely inertial: gyro heading, accelerometer integrated twice (biases taken "
+            "while the encoders say the robot stands still); drifts fast",
+            ImuParams,
+            imu_only,
+        ),
+        Method(
+            "rotary+gyro",
+            "distance from the rotary encoders, heading from the bias-corrected gyro",
+            RotaryGyroParams,
+            rotary_gyro,
+        ),
+        Method(
+            "optical+gyro",
+            f"distance from the optical encoders, heading from the gyro; {_OPTICAL_SIGN}",
+            OpticalGyroParams,
+            optical_gyro,
+        ),
+        Method(
+            "ekf",
+            "extended Kalman filter (x, y, theta, v, w) fusing the raw encoder speeds and "
+            "gyro samples",
+            EkfParams,
+            ekf,
+        ),
+        Method(
+            "calibrated",
+            "track kinematics with an effective track width and per-side scale factors "
+            "fitted to ground truth (needs a calibration)",
+            CalibratedParams,
+            calibrated,
+        ),
+    )
+}
+
+
+def get_method(name: str) -> Method[Any]:
+    if name not in METHODS:
+        raise OdometryError(f"unknown odometry method {name!r} (one of {', '.join(METHODS)})")
+    return METHODS[name]

@@ -1,0 +1,1 @@
+"""``station process``: ground truth, every odometry method, evaluation, and the report."""

@@ -1,0 +1,95 @@
+"""``station process SESSION_DIR... [-o DIR]``."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+from typing import Any
+
+from rich.console import Console
+from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
+
+from station.odometry.methods import METHODS
+from station.report.collect import fit_calibration, process_session
+from station.report.html import write_report, write_results
+
+
+def add_parser(sub: Any) -> None:
+    p = sub.add_parser("process", help="ground truth, every odometry method, evaluation, report")
+    p.add_argument("sessions", nargs="+", type=Path, metavar="SESSION_DIR")
+    p.add_argument("-o", "--out", type=Path, default=Path("report"), help="output folder")
+    p.add_argument("--camera", type=Path, help="camera intrinsics (station calibrate-camera)")
+    p.add_argument(
+        "--calibration-session",
+        type=Path,
+        help="fit the calibrated kinematics on this session (default: the first "
+        "of several sessions, which is then only used for that)",
+    )
+    p.add_argument(
+        "--model",
+        type=Path,
+        action="append",
+        default=[],
+        help="a learned model from station train (repeatable)",
+    )
+    p.set_defaults(func=cmd_process)
+
+
+def cmd_process(args: argparse.Namespace) -> int:
+    console = Console(stderr=True)
+    sessions = list(args.sessions)
+    cal_session = args.calibration_session
+    if cal_session is None and len(sessions) > 1:
+        cal_session, sessions = sessions[0], sessions[1:]
+    steps = (len(METHODS) + 1 + len(args.model)) * len(sessions) + (1 if cal_session else 0)
+    out: Path = args.out
+    out.mkdir(parents=True, exist_ok=True)
+    results = []
+    with Progress(
+        TextColumn("{task.description}"),
+        BarColumn(),
+        TextColumn("{task.completed}/{task.total}"),
+        TimeElapsedColumn(),
+        console=console,
+        transient=True,
+    ) as bar:
+        task = bar.add_task("processing", total=steps)
+
+        def step(what: str) -> None:
+            bar.update(task, advance=1, description=what)
+
+        calibration = fit_calibration(cal_session, args.camera, step) if cal_session else None
+        for folder in sessions:
+            results.append(
+                process_session(
+                    folder,
+                    camera=args.camera,
+                    calibration=calibration,
+                    models=args.model,
+                    out=out / folder.name,
+                    step=step,
+                )
+            )
+    notes = []
+    if calibration is not None:
+        b, a = calibration.before, calibration.after
+        fitted, nominal = calibration.params, calibration.nominal
+        notes.append(
+            f"Calibrated kinematics fitted on {cal_session}: effective track width "
+            f"{fitted.track_width:.3f} m (physical {nominal.track_width:.3f} m), scale left "
+            f"{fitted.scale_left:.3f}, right {fitted.scale_right:.3f}; on the calibration "
+            f"session ATE {b.ate_m * 100:.1f} cm before, {a.ate_m * 100:.1f} cm after."
+        )
+    extra = {"notes": notes, "calibration_session": str(cal_session) if cal_session else None}
+    report = write_report(results, out, extra)
+    write_results(results, out, extra)
+    for r in results:
+        best = min(r.methods, key=lambda m: m.se2.ate.rmse, default=None)
+        if best is not None:
+            console.print(
+                f"{r.session_id}: best {best.name}, ATE {best.se2.ate.rmse * 100:.1f} cm "
+                f"({len(r.methods)} methods)",
+                highlight=False,
+            )
+    print(f"report: {report}")
+    return 0

@@ -1,0 +1,146 @@
+"""``report.html`` (self-contained: figures embedded) and ``results.json``."""
+
+from __future__ import annotations
+
+import base64
+import html
+import json
+import math
+from pathlib import Path
+from typing import Any
+
+from shared.atomic import write_atomic
+from station.report import plots
+from station.report.collect import SessionResult, summary_row
+
+
+def _img(png: bytes, alt: str) -> str:
+    data = base64.b64encode(png).decode()
+    return f'<img alt="{html.escape(alt)}" src="data:image/png;base64,{data}">'
+
+
+def _fmt(v: Any, scale: float = 1.0, digits: int = 3) -> str:
+    if v is None or (isinstance(v, float) and math.isnan(v)):
+        return "-"
+    return f"{v * scale:.{digits}f}"
+
+
+def _table(s: SessionResult) -> str:
+    rows = []
+    for r in s.methods:
+        row = summary_row(r)
+        rows.append(
+            "<tr><td>{}</td><td>{}</td><td>{}</td><td>{}</td><td>{}</td><td>{}</td><td>{}</td>"
+            "<td>{}</td><td>{}</td></tr>".format(
+                html.escape(r.name),
+                _fmt(row["mean_position_error_m"], 100, 2),
+                _fmt(row["ate_rmse_m"], 100, 2),
+                _fmt(row["ate_median_m"], 100, 2),
+                _fmt(row["ate_max_m"], 100, 2),
+                _fmt(row["final_drift_percent"], 1, 2),
+                _fmt(row["heading_rmse_deg"], 1, 2),
+                _fmt(row["rpe_translation_rmse_m"], 100, 2),
+                html.escape(r.description),
+            )
+        )
+    head = (
+        "<tr><th>method</th><th>mean position error (cm, anchored)</th><th>ATE RMSE (cm)</th>"
+        "<th>ATE median (cm)</th><th>ATE max (cm)</th><th>final drift (% of distance)</th>"
+        "<th>heading RMSE (deg, anchored)</th><th>RPE per 0.5 m, RMSE (cm)</th>"
+        "<th>how</th></tr>"
+    )
+    return f"<table>{head}{''.join(rows)}</table>"
+
+
+def _quality(s: SessionResult) -> str:
+    q = s.gt_quality
+    if not q:
+        return f"<p>Ground truth: {html.escape(s.gt_source)}.</p>"
+    cov = q["coverage"]
+    res = ", ".join(f"{k}: {v:.2f}" for k, v in q["held_out_residual_mm"].items())
+    warn = "".join(f"<li>{html.escape(w)}</li>" for w in q["warnings"])
+    return (
+        f"<p>Ground truth: {html.escape(s.gt_source)}. Coverage: {cov['detected']:.1%} detected, "
+        f"{cov['interpolated']:.1%} interpolated, {cov['missing']:.1%} missing. Calibration: "
+        f"held-out RMSE {q['held_out_rmse_mm']:.2f} mm; camera height "
+        f"{q['camera_height_m']:.3f} m; intrinsics {html.escape(q['intrinsics'])}; flagged markers "
+        f"{q['flagged_markers'] or 'none'}.</p><p class=small>Held-out residual per floor marker "
+        f"(mm): {res}</p>" + (f"<ul>{warn}</ul>" if warn else "")
+    )
+
+
+CSS = """body{font-family:sans-serif;max-width:1200px;margin:auto;padding:1em}
+table{border-collapse:collapse;font-size:13px}td,th{border:1px solid #ccc;padding:3px 6px}
+th{background:#eee}img{max-width:100%}.small{font-size:12px;color:#555}
+.grid{display:grid;grid-template-columns:1fr 1fr;gap:8px}"""
+
+
+def write_report(sessions: list[SessionResult], out: Path, extra: dict[str, Any]) -> Path:
+    parts = [
+        f"<!doctype html><meta charset=utf-8><title>odomlab report</title><style>{CSS}</style>",
+        "<h1>odomlab: odometry against ground truth</h1>",
+    ]
+    parts.append(
+        "<p class=small>Sessions: "
+        + ", ".join(html.escape(s.session_id) for s in sessions)
+        + ". Metrics: station.evaluation (evo's definitions). Anchored: the estimate "
+        "started at the ground truth's first pose; ATE: after the best SE(2) fit.</p>"
+    )
+    for note in extra.get("notes", []):
+        parts.append(f"<p>{html.escape(note)}</p>")
+    for s in sessions:
+        parts.append(f"<h2>{html.escape(s.session_id)} ({html.escape(s.label)})</h2>")
+        parts.append(_quality(s))
+        parts.append(_table(s))
+        if s.skipped:
+            parts.append(
+                "<ul>"
+                + "".join(
+                    f"<li>{html.escape(k)}: not run: {html.escape(v)}</li>"
+                    for k, v in s.skipped.items()
+                )
+                + "</ul>"
+            )
+        parts.append(_img(plots.error_bars_figure(s), "mean position error per method"))
+        parts.append(_img(plots.all_methods_figure(s), "all methods"))
+        parts.append(_img(plots.error_over_figure(s), "error over time and distance"))
+        parts.append("<div class=grid>")
+        for k, r in enumerate(s.methods):
+            parts.append(_img(plots.trajectory_figure(s, r, plots.COLORS[k % 10]), r.name))
+        parts.append("</div>")
+        parts.append(
+            "<details><summary>parameters</summary><pre>"
+            + html.escape(json.dumps({r.name: r.params for r in s.methods}, indent=1, default=str))
+            + "</pre></details>"
+        )
+    path = out / "report.html"
+    write_atomic(path, "\n".join(parts).encode())
+    return path
+
+
+def write_results(sessions: list[SessionResult], out: Path, extra: dict[str, Any]) -> Path:
+    doc = {
+        **extra,
+        "sessions": [
+            {
+                "id": s.session_id,
+                "folder": str(s.folder),
+                "label": s.label,
+                "ground_truth": {"source": s.gt_source, **s.gt_quality},
+                "methods": {
+                    r.name: {
+                        **summary_row(r),
+                        "origin": r.origin.to_json(),
+                        "se2": r.se2.to_json(),
+                        "description": r.description,
+                    }
+                    for r in s.methods
+                },
+                "skipped": s.skipped,
+            }
+            for s in sessions
+        ],
+    }
+    path = out / "results.json"
+    write_atomic(path, (json.dumps(doc, indent=2, default=str) + "\n").encode())
+    return path
