@@ -13,6 +13,7 @@ $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip
 	$(PY) -m pip install --quiet -e '.[station,dev]'
+	$(PY) -m pip install --quiet torch==2.13.0  # exactly: a looser pin pulls a multi-GB CUDA build
 	touch $(STAMP)
 
 demo: $(STAMP)

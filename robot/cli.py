@@ -141,7 +141,8 @@ def cmd_simulate(args: argparse.Namespace) -> int:
 def cmd_simulate_charuco(args: argparse.Namespace) -> int:
     """ChArUco images from the simulated camera, for ``station calibrate-camera``."""
     from robot.devices.sim.camera_model import CameraModel
-    from robot.devices.sim.charuco import DEFAULT_SPEC, write_charuco_images
+    from robot.devices.sim.charuco import write_charuco_images
+    from shared.charuco_board import DEFAULT_BOARD
 
     if args.count < 1:
         raise ConfigError("simulate-charuco: --count must be at least 1")
@@ -163,13 +164,28 @@ def cmd_simulate_charuco(args: argparse.Namespace) -> int:
     )
     print(
         f"wrote {len(paths)} ChArUco images ({dev.width}x{dev.height}) into {args.out}; "
-        f"board {DEFAULT_SPEC.describe()} (the station's default)"
+        f"board {DEFAULT_BOARD.describe()} (the station's default)"
     )
     print(
         f"the simulated camera: fx = fy = {cam.focal_px:g} px, principal point "
         f"({(dev.width - 1) / 2:g}, {(dev.height - 1) / 2:g}), k1 = {cam.k1:g}, k2 = {cam.k2:g}"
     )
     print(f"calibrate with: station calibrate-camera {args.out} -o camera.json")
+    return 0
+
+
+def cmd_check(args: argparse.Namespace) -> int:
+    """Open every configured device, read for a while, print what is found and what to fix."""
+    from robot.devices.check import check_devices, format_table
+
+    cfg = _config(args)
+    rows = check_devices(cfg, seconds=args.seconds)
+    print(format_table(rows))
+    bad = [r for r in rows if not r.healthy]
+    if bad:
+        print(f"robotd check: {len(bad)} device(s) not healthy: {', '.join(r.device for r in bad)}")
+        return 1
+    print("robotd check: all devices healthy")
     return 0
 
 
@@ -235,6 +251,11 @@ def build_parser() -> argparse.ArgumentParser:
     ch.add_argument("--count", type=int, default=20, help="number of images (default 20)")
     ch.add_argument("--seed", type=int, help="simulation seed (overrides sim.seed)")
     ch.set_defaults(func=cmd_simulate_charuco)
+
+    chk = sub.add_parser("check", help="open every configured device and report what to fix")
+    _add_config_args(chk)
+    chk.add_argument("--seconds", type=float, default=3.0, help="how long to read (default 3)")
+    chk.set_defaults(func=cmd_check)
     return p
 
 

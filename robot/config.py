@@ -44,16 +44,20 @@ class DriveConfig(_Strict):
 
 class EncodersConfig(_Strict):
     rate_hz: Annotated[float, msgspec.Meta(ge=50, le=1000)] = 200.0
-    backend: Literal["sim"] = "sim"
+    backend: Literal["sim", "board"] = "sim"  # board: the encoder board on a serial port
     port: str = "/dev/ttyACM0"
     baudrate: Annotated[int, msgspec.Meta(gt=0)] = 115200
 
 
 class ImuConfig(_Strict):
-    backend: Literal["sim"] = "sim"
+    backend: Literal["sim", "mpu6050"] = "sim"
     bus: Annotated[int, msgspec.Meta(ge=0)] = 1
     address: Annotated[int, msgspec.Meta(ge=0, le=127)] = 0x68
     rate_hz: Annotated[float, msgspec.Meta(ge=100, le=1000)] = 200.0
+    gyro_range_dps: Literal[250, 500, 1000, 2000] = 500  # mpu6050
+    accel_range_g: Literal[2, 4, 8, 16] = 4  # mpu6050
+    dlpf_hz: Literal[260, 184, 94, 44, 21, 10, 5] = 94  # mpu6050 digital low-pass filter
+    calibrate_s: NonNeg = 2.0  # standstill gyro-bias calibration at start; 0: none
 
 
 class CameraConfig(_Strict):
@@ -67,10 +71,19 @@ class CameraConfig(_Strict):
 
 
 class MotorsConfig(_Strict):
-    backend: Literal["sim"] = "sim"
+    backend: Literal["sim", "pca9685"] = "sim"
     bus: Annotated[int, msgspec.Meta(ge=0)] = 1
     address: Annotated[int, msgspec.Meta(ge=0, le=127)] = 0x40
     max_track_speed: Pos = 0.8  # m/s at full throttle
+    oscillator_hz: Annotated[float, msgspec.Meta(ge=20e6, le=30e6)] = 25e6  # pca9685, calibrated
+    neutral_us: Annotated[float, msgspec.Meta(ge=1000, le=2000)] = 1500.0
+    left_channel: Annotated[int, msgspec.Meta(ge=0, le=15)] = 0
+    right_channel: Annotated[int, msgspec.Meta(ge=0, le=15)] = 1
+    left_trim_us: Annotated[float, msgspec.Meta(ge=-200, le=200)] = 0.0
+    right_trim_us: Annotated[float, msgspec.Meta(ge=-200, le=200)] = 0.0
+    left_reversed: bool = False
+    right_reversed: bool = False
+    arm_s: NonNeg = 2.0  # neutral held this long at start so the ESCs arm
 
 
 class LidarConfig(_Strict):

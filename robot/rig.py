@@ -93,4 +93,26 @@ def build_rig(cfg: Config, clock: Clock, *, camera: bool = True) -> Rig:
     if dev.lidar.backend == "sim":
         lidar = SimLidar(world, clock, sim.lidar, survey.arena, dev.lidar.rate_hz, sim.seed)
     motors = SimMotors(world, clock, dev.motors.max_track_speed)
-    return Rig(clock, survey, encoders, imu, cam, lidar, motors, world)
+    rig = Rig(clock, survey, encoders, imu, cam, lidar, motors, world)
+    _attach_real_devices(rig, cfg, camera=camera)
+    return rig
+
+
+def _attach_real_devices(rig: Rig, cfg: Config, *, camera: bool) -> None:
+    """Replace the simulated devices by real drivers where the config names a real backend.
+
+    The simulated world stays while any device still reads it; with none left
+    the session is not simulated (no ground truth from a world nobody sees).
+    """
+    from robot.devices import factory
+
+    dev = cfg.devices
+    if dev.encoders.backend != "sim":
+        rig.encoders = factory.encoders(dev.encoders)
+    if dev.imu.backend != "sim":
+        rig.imu = factory.imu(dev.imu)
+    if dev.motors.backend != "sim":
+        rig.motors = factory.motors(dev.motors)
+    backends = (dev.encoders, dev.imu, dev.motors, dev.camera, dev.lidar)
+    if all(b.backend != "sim" for b in backends):
+        rig.world = None

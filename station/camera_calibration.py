@@ -39,6 +39,7 @@ import numpy as np
 import numpy.typing as npt
 
 from shared.atomic import write_atomic
+from shared.charuco_board import DEFAULT_BOARD, BoardSpec
 
 F64 = npt.NDArray[np.float64]
 
@@ -57,57 +58,6 @@ class CalibrationError(ValueError):
 
 class CameraFileError(ValueError):
     """A camera file that cannot be used; the message names the file and the field."""
-
-
-@dataclass(frozen=True)
-class BoardSpec:
-    """A ChArUco board: squares across (x) and down (y), edge lengths in metres."""
-
-    squares_x: int = 7
-    squares_y: int = 5
-    square_m: float = 0.04
-    marker_m: float = 0.03
-    dictionary: str = "DICT_4X4_50"
-    first_id: int = 15
-
-    @property
-    def n_markers(self) -> int:
-        return self.squares_x * self.squares_y // 2
-
-    @property
-    def n_corners(self) -> int:
-        return (self.squares_x - 1) * (self.squares_y - 1)
-
-    @property
-    def ids(self) -> range:
-        return range(self.first_id, self.first_id + self.n_markers)
-
-    def board(self) -> cv2.aruco.CharucoBoard:
-        d = cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, self.dictionary))
-        ids = np.arange(self.first_id, self.first_id + self.n_markers, dtype=np.int32)
-        return cv2.aruco.CharucoBoard(
-            (self.squares_x, self.squares_y), self.square_m, self.marker_m, d, ids
-        )
-
-    def describe(self) -> str:
-        """The spec in ``--board`` form."""
-        return (
-            f"{self.squares_x},{self.squares_y},{self.square_m:g},{self.marker_m:g},"
-            f"{self.dictionary},{self.first_id}"
-        )
-
-    def to_json(self) -> dict[str, Any]:
-        return {
-            "squares_x": self.squares_x,
-            "squares_y": self.squares_y,
-            "square_m": self.square_m,
-            "marker_m": self.marker_m,
-            "dictionary": self.dictionary,
-            "first_id": self.first_id,
-        }
-
-
-DEFAULT_BOARD = BoardSpec()
 
 
 def _dictionary_size(name: str) -> int:

@@ -414,6 +414,13 @@ def cmd_odometry(args: argparse.Namespace) -> int:
     return run(args)
 
 
+def cmd_train(args: argparse.Namespace) -> int:
+    """Train the paper's odometry networks (PyTorch) on sessions with ground truth."""
+    from station.learned.command import run_train
+
+    return run_train(args)
+
+
 # -- parser -------------------------------------------------------------------------------
 
 
@@ -613,6 +620,23 @@ def build_parser() -> argparse.ArgumentParser:
         help="save the fitted parameters (a --params file for later runs)",
     )
     od.set_defaults(func=cmd_odometry)
+
+    from station.learned.command import add_train_arguments
+
+    tr = sub.add_parser(
+        "train",
+        help="train the paper's odometry networks (PyTorch) on sessions with ground truth",
+        description="The core paper's network (fully connected 32-32-16-3, ReLU, 10 % dropout) "
+        "per sensor set, trained with teacher forcing on the ground-truth poses. Writes a model "
+        "file (weights, input names, scalers, sensor set, variant, training config) for "
+        "station.learned.load_model / predict_trajectory.",
+    )
+    add_train_arguments(tr)
+    tr.set_defaults(func=cmd_train)
+
+    from station.lidar.command import add_import_parser
+
+    add_import_parser(sub)
     return p
 
 

@@ -18,7 +18,7 @@ import pytest
 
 from robot.config import SimConfig
 from robot.devices.sim.camera_model import CameraModel
-from robot.devices.sim.charuco import DEFAULT_SPEC, CharucoRenderer
+from robot.devices.sim.charuco import CharucoRenderer
 from shared.survey import DEFAULT_SURVEY, load_survey
 from station.camera_calibration import (
     DEFAULT_BOARD,
@@ -64,17 +64,10 @@ def camera_json(images: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
     return out
 
 
-def test_boards_agree_and_stay_clear_of_the_arena() -> None:
-    """The robot renders the board the station looks for, and its ids are not the arena's."""
-    robot, st = DEFAULT_SPEC, DEFAULT_BOARD
-    assert (robot.squares_x, robot.squares_y, robot.square_m, robot.marker_m) == (
-        st.squares_x,
-        st.squares_y,
-        st.square_m,
-        st.marker_m,
-    )
-    assert (robot.dictionary, robot.first_id) == (st.dictionary, st.first_id)
-    assert robot.describe() == st.describe() == "7,5,0.04,0.03,DICT_4X4_50,15"
+def test_board_stays_clear_of_the_arena() -> None:
+    """The board's marker ids are not the arena's, so no detector can confuse the two."""
+    st = DEFAULT_BOARD
+    assert st.describe() == "7,5,0.04,0.03,DICT_4X4_50,15"
     survey = load_survey(DEFAULT_SURVEY)
     arena_ids = {m.id for m in survey.floor_markers} | {survey.robot_marker.id}
     board_ids = set(st.board().getIds().ravel().tolist())

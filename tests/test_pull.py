@@ -284,8 +284,11 @@ def test_a_second_pull_into_the_same_folder_is_refused_while_one_runs(
     first = _popen_pull(link, session, "--dest", str(dest), *SLOW)
     try:
         _wait_for(lambda: _part_size(part) > 0, "the first pull to start writing")
+        # frozen mid-download (it still holds its lock): on a fast machine it would
+        # otherwise finish before the second pull has even started
+        first.send_signal(signal.SIGSTOP)
         second = _pull(link, session, "--dest", str(dest))
-        assert second.returncode == 2
+        assert second.returncode == 2, second.stderr
         assert "another station pull is downloading" in second.stderr
     finally:
         first.send_signal(signal.SIGKILL)

@@ -14,14 +14,12 @@ The board is only ever used for intrinsics, in its own set of images, but its
 marker ids start after the simulated arena's floor markers (0..14) and stay
 clear of the robot's marker (42), so no detector can confuse the two.
 
-This module must agree with ``station.camera_calibration.DEFAULT_BOARD`` (the
-station cannot import the robot and vice versa; a test checks they match).
+The board is ``shared.charuco_board.DEFAULT_BOARD``, the one the station looks for.
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -30,6 +28,7 @@ import numpy as np
 import numpy.typing as npt
 
 from robot.devices.sim.camera_model import CameraModel
+from shared.charuco_board import DEFAULT_BOARD, BoardSpec
 
 F32 = npt.NDArray[np.float32]
 F64 = npt.NDArray[np.float64]
@@ -40,40 +39,6 @@ _PAPER, _INK = 215.0, 20.0
 _MIN_SQUARE_TEXELS = 8
 
 
-@dataclass(frozen=True)
-class CharucoSpec:
-    """A ChArUco board: squares across and down, their edge, the markers' edge (m)."""
-
-    squares_x: int = 7
-    squares_y: int = 5
-    square_m: float = 0.04
-    marker_m: float = 0.03
-    dictionary: str = "DICT_4X4_50"
-    first_id: int = 15
-    margin_m: float = 0.01  # white paper around the chessboard
-
-    @property
-    def n_markers(self) -> int:
-        return self.squares_x * self.squares_y // 2
-
-    def board(self) -> cv2.aruco.CharucoBoard:
-        d = cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, self.dictionary))
-        ids = np.arange(self.first_id, self.first_id + self.n_markers, dtype=np.int32)
-        return cv2.aruco.CharucoBoard(
-            (self.squares_x, self.squares_y), self.square_m, self.marker_m, d, ids
-        )
-
-    def describe(self) -> str:
-        """The spec as ``station calibrate-camera --board`` takes it."""
-        return (
-            f"{self.squares_x},{self.squares_y},{self.square_m:g},{self.marker_m:g},"
-            f"{self.dictionary},{self.first_id}"
-        )
-
-
-DEFAULT_SPEC = CharucoSpec()
-
-
 class _BoardTexture:
     """The printed board as premultiplied (grey, coverage) planes, ``n`` texels a square.
 
@@ -82,7 +47,7 @@ class _BoardTexture:
     ``cv2.remap`` texel coordinates (texel centres at integers).
     """
 
-    def __init__(self, spec: CharucoSpec, n: int):
+    def __init__(self, spec: BoardSpec, n: int):
         margin = max(1, round(spec.margin_m / spec.square_m * n))
         size = (spec.squares_x * n + 2 * margin, spec.squares_y * n + 2 * margin)
         img = spec.board().generateImage(size, marginSize=margin, borderBits=1)
@@ -111,7 +76,7 @@ class CharucoRenderer:
     def __init__(
         self,
         model: CameraModel,
-        spec: CharucoSpec = DEFAULT_SPEC,
+        spec: BoardSpec = DEFAULT_BOARD,
         *,
         supersample: int = 3,
         noise_sigma: float = 2.0,
@@ -353,7 +318,7 @@ def write_charuco_images(
     *,
     count: int = 20,
     seed: int = 1,
-    spec: CharucoSpec = DEFAULT_SPEC,
+    spec: BoardSpec = DEFAULT_BOARD,
     supersample: int = 3,
     noise_sigma: float = 2.0,
     jpeg_quality: int = 90,

@@ -1,0 +1,242 @@
+"""ICP scan matching: point-to-point (seed 001, eq. 6) and point-to-line, with fitness figures.
+
+A match finds the rigid motion ``T = (x, y, theta)`` that maps the *source*
+points onto the *target* points (``target ~ R source + t``). For scan-to-scan
+odometry the source is the new scan and the target the previous one, so
+``T`` is the new scan's pose in the previous scan's frame.
+
+Each iteration pairs every source point with its nearest target point
+(``scipy.spatial.cKDTree``: a tree build is ~0.1 ms for a 360-beam scan,
+far cheaper than a hand-written search), rejects pairs farther than
+``max_dist`` and then keeps only the ``trim`` share of the closest remaining
+pairs (trimmed ICP: a moved chair or a newly seen doorway should not pull
+the solution), and solves for the motion:
+
+- point-to-point: the closed-form SVD (Kabsch) solution of eq. 6 with
+  ``w_ij = 1`` for the chosen pairs and 0 otherwise;
+- point-to-line: one Gauss-Newton step on the distance of each point to its
+  pair's local line (the target's normal from a PCA of its neighbours).
+  Walls are lines, so this does not suffer point-to-point's bias from two
+  scans never sampling a wall at the same places.
+
+``max_dist`` may be a sequence of decreasing gates, each iterated to
+convergence: a wide gate first pulls a poor initial guess in, a narrow one
+then stops far-off pairs from biasing the final answer.
+
+Every result carries a fitness (inlier RMSE, inlier share) and a degeneracy
+figure: the smallest over the largest eigenvalue of the point-to-line
+information matrix ``J^T J`` (rotation scaled by the scan's radius). In a
+long featureless corridor every normal points across it, the along-corridor
+direction has no information, the ratio goes to ~0 and ``degenerate`` is
+set: such a match must be reported, not trusted.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from station.lidar.scans import FloatArray
+
+METHODS = ("point_to_point", "point_to_line")
+DEGENERACY_THRESHOLD = 0.02  # below this eigenvalue ratio a match is flagged degenerate
+
+
+@dataclass(frozen=True)
+class IcpResult:
+    x: float
+    y: float
+    theta: float
+    rmse: float  # RMS distance of the inlier pairs (point-to-point) or to lines, m
+    inlier_share: float  # kept pairs / source points
+    iterations: int
+    converged: bool
+    degeneracy: float  # lambda_min / lambda_max of the information matrix, 0..1
+    weak_direction: tuple[float, float, float]  # its eigenvector (x, y, theta * radius)
+
+    @property
+    def degenerate(self) -> bool:
+        return self.degeneracy < DEGENERACY_THRESHOLD
+
+    @property
+    def matrix(self) -> FloatArray:
+        return se2_matrix(self.x, self.y, self.theta)
+
+
+def se2_matrix(x: float, y: float, theta: float) -> FloatArray:
+    c, s = math.cos(theta), math.sin(theta)
+    return np.array([[c, -s, x], [s, c, y], [0.0, 0.0, 1.0]])
+
+
+def se2_params(m: FloatArray) -> tuple[float, float, float]:
+    return float(m[0, 2]), float(m[1, 2]), math.atan2(m[1, 0], m[0, 0])
+
+
+def transform(points: FloatArray, x: float, y: float, theta: float) -> FloatArray:
+    c, s = math.cos(theta), math.sin(theta)
+    return np.asarray(points @ np.array([[c, s], [-s, c]]) + (x, y), dtype=np.float64)
+
+
+class Target:
+    """A target point set with its KD-tree and normals, built once and reused.
+
+    Scan-to-map matching and the bench match many sources against one target;
+    building the tree and the normals once makes that cheap.
+    """
+
+    def __init__(self, points: FloatArray, normal_k: int = 5) -> None:
+        self.points = np.ascontiguousarray(points, dtype=np.float64)
+        if len(self.points) < 3:
+            raise ValueError(f"ICP target needs at least 3 points, has {len(self.points)}")
+        self.tree = cKDTree(self.points)
+        k = min(normal_k, len(self.points))
+        _, idx = self.tree.query(self.points, k=k)
+        nb = self.points[idx]  # n x k x 2
+        d = nb - nb.mean(axis=1, keepdims=True)
+        cov = np.einsum("nki,nkj->nij", d, d)
+        _, vecs = np.linalg.eigh(cov)  # ascending: column 0 is the normal
+        self.normals = vecs[:, :, 0]
+
+
+def _kabsch(p: FloatArray, q: FloatArray) -> tuple[float, float, float]:
+    pc, qc = p.mean(axis=0), q.mean(axis=0)
+    h = (p - pc).T @ (q - qc)
+    u, _, vt = np.linalg.svd(h)
+    r = vt.T @ u.T
+    if np.linalg.det(r) < 0:  # a reflection: flip the weakest axis
+        vt[1] *= -1
+        r = vt.T @ u.T
+    t = qc - r @ pc
+    return float(t[0]), float(t[1]), math.atan2(r[1, 0], r[0, 0])
+
+
+def _line_step(p: FloatArray, q: FloatArray, n: FloatArray) -> tuple[float, float, float]:
+    # residual n.(p + dtheta * perp(p) + t - q), linearized in (tx, ty, dtheta)
+    j = np.column_stack((n[:, 0], n[:, 1], n[:, 1] * p[:, 0] - n[:, 0] * p[:, 1]))
+    r = np.einsum("ij,ij->i", n, q - p)
+    h = j.T @ j
+    # Levenberg damping: in a corridor (or on one wall) h is near-singular and an
+    # undamped step jumps metres along the unconstrained direction
+    h += (1e-4 * np.trace(h) / 3 + 1e-12) * np.eye(3)
+    dx, dy, dth = (float(v) for v in np.linalg.solve(h, j.T @ r))
+    # the linearization's rotation is about the origin: the caller applies it exactly
+    return dx, dy, dth
+
+
+def _information(p: FloatArray, n: FloatArray) -> tuple[float, tuple[float, float, float]]:
+    if len(p) < 3:
+        return 0.0, (0.0, 0.0, 0.0)
+    c = p.mean(axis=0)
+    d = p - c
+    radius = max(float(np.sqrt(np.mean(np.sum(d * d, axis=1)))), 1e-6)
+    j = np.column_stack((n[:, 0], n[:, 1], (n[:, 1] * d[:, 0] - n[:, 0] * d[:, 1]) / radius))
+    vals, vecs = np.linalg.eigh(j.T @ j)
+    ratio = float(vals[0] / vals[2]) if vals[2] > 0 else 0.0
+    w = vecs[:, 0]
+    return max(ratio, 0.0), (float(w[0]), float(w[1]), float(w[2]))
+
+
+def icp(
+    source: FloatArray,
+    target: FloatArray | Target,
+    init: tuple[float, float, float] = (0.0, 0.0, 0.0),
+    *,
+    method: str = "point_to_point",
+    max_dist: float | Sequence[float] = (1.0, 0.3),
+    trim: float = 0.9,
+    max_iter: int = 50,
+    tol: float = 1e-7,
+) -> IcpResult:
+    """Align ``source`` (N x 2) to ``target``; see the module docstring for the options."""
+    if method not in METHODS:
+        raise ValueError(f"unknown ICP method {method!r} (one of {', '.join(METHODS)})")
+    if not 0 < trim <= 1:
+        raise ValueError(f"trim must be in (0, 1], got {trim}")
+    tgt = target if isinstance(target, Target) else Target(target)
+    src = np.asarray(source, dtype=np.float64)
+    if len(src) < 3:
+        raise ValueError(f"ICP source needs at least 3 points, has {len(src)}")
+    gates = [float(max_dist)] if isinstance(max_dist, int | float) else [float(g) for g in max_dist]
+    x, y, th = init
+    iterations = 0
+    converged = False
+    keep = np.zeros(0, dtype=np.intp)
+    idx = np.zeros(len(src), dtype=np.intp)
+    dist = np.zeros(len(src))
+    for gate in gates:
+        converged = False
+        for _ in range(max_iter):
+            iterations += 1
+            moved = transform(src, x, y, th)
+            dist, idx = tgt.tree.query(moved, distance_upper_bound=gate)
+            keep = np.flatnonzero(np.isfinite(dist))
+            if len(keep) < 3:
+                x, y, th = init  # lost: report the guess, not a half-way jump
+                break
+            if trim < 1 and len(keep) > 3:
+                cut = max(3, math.ceil(trim * len(keep)))
+                keep = keep[np.argpartition(dist[keep], cut - 1)[:cut]]
+            p, q = moved[keep], tgt.points[idx[keep]]
+            if method == "point_to_point":
+                dx, dy, dth = _kabsch(p, q)
+            else:
+                dx, dy, dth = _line_step(p, q, tgt.normals[idx[keep]])
+            # compose the increment (applied in the target frame) with the estimate
+            m = se2_matrix(dx, dy, dth) @ se2_matrix(x, y, th)
+            x, y, th = se2_params(m)
+            if math.hypot(dx, dy) < tol and abs(dth) < tol:
+                converged = True
+                break
+    moved = transform(src, x, y, th)
+    if len(keep) >= 3:
+        p, q = moved[keep], tgt.points[idx[keep]]
+        n = tgt.normals[idx[keep]]
+        if method == "point_to_point":
+            rmse = float(np.sqrt(np.mean(np.sum((p - q) ** 2, axis=1))))
+        else:
+            rmse = float(np.sqrt(np.mean(np.einsum("ij,ij->i", n, p - q) ** 2)))
+        degeneracy, weak = _information(p, n)
+    else:
+        rmse, degeneracy, weak = math.inf, 0.0, (0.0, 0.0, 0.0)
+    return IcpResult(
+        x=x,
+        y=y,
+        theta=th,
+        rmse=rmse,
+        inlier_share=len(keep) / len(src),
+        iterations=iterations,
+        converged=converged,
+        degeneracy=degeneracy,
+        weak_direction=weak,
+    )
+
+
+def icp_search(
+    source: FloatArray,
+    target: FloatArray | Target,
+    init: tuple[float, float, float] = (0.0, 0.0, 0.0),
+    rotations_deg: Sequence[float] = (0.0, -15.0, 15.0, -30.0, 30.0, -45.0, 45.0),
+    **kw: object,
+) -> IcpResult:
+    """ICP from several initial headings around ``init``; the best-fitting result.
+
+    For logs with large motion between scans and no trustworthy odometry:
+    ICP's basin of convergence is some tens of degrees, so a handful of
+    starts covers the turns between the public logs' scans. Best = the most
+    inliers, then the lowest RMSE.
+    """
+    tgt = target if isinstance(target, Target) else Target(target)
+    best: IcpResult | None = None
+    for d in rotations_deg:
+        r = icp(source, tgt, (init[0], init[1], init[2] + math.radians(d)), **kw)  # type: ignore[arg-type]
+        if best is None or (round(r.inlier_share, 3), -r.rmse) > (
+            round(best.inlier_share, 3),
+            -best.rmse,
+        ):
+            best = r
+    assert best is not None
+    return best
