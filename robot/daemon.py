@@ -19,7 +19,7 @@ import signal
 import time
 from collections.abc import Callable, Coroutine
 from concurrent.futures import Future, ThreadPoolExecutor
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 from robot.arbiter import DriveArbiter
@@ -38,7 +38,6 @@ from robot.recorder import (
 from robot.rig import Rig
 from robot.sampler import Sampler
 from robot.sdnotify import Notifier
-from shared.records import Record
 
 log = logging.getLogger("robotd")
 
@@ -59,7 +58,6 @@ async def sleep_until_ns(t_ns: int) -> None:
 class SessionStats:
     late_ticks: int = 0
     records: int = 0
-    jitter_ns: list[int] = field(default_factory=list)
 
 
 class Daemon:
@@ -80,7 +78,6 @@ class Daemon:
         self._stop = asyncio.Event()
         self.stats = SessionStats()
         self.last_error = ""
-        self.on_record: list[Callable[[Record], None]] = []
         # One sampler for the daemon's life: while idle the monitor drains it,
         # so sensor rates and health are known before a session starts.
         self.sampler = Sampler(
@@ -184,7 +181,6 @@ class Daemon:
             tick = t0 + k * period_ns
             await sleep_until_ns(tick)
             wake = self.clock.now_ns()
-            self.stats.jitter_ns.append(wake - tick)
             # the capture time this tick's frame should have (ticks are phase-locked to frames)
             expected = tick - frame_offset
             frame = await self._frame_for_tick(last_seq, expected, period_ns, tick + late_ns)
@@ -208,8 +204,6 @@ class Daemon:
                 return
             # not awaited: the disk thread writes in order while the next tick is prepared
             self._io.submit(recorder.append, record).add_done_callback(self._write_done)
-            for cb in self.on_record:
-                cb(record)
             k += 1
 
     async def _first_tick(self) -> tuple[int, int]:
