@@ -15,6 +15,8 @@ from typing import Annotated, Any, Literal
 
 import msgspec
 
+from shared.textfile import read_user_text
+
 Pos = Annotated[float, msgspec.Meta(gt=0)]
 NonNeg = Annotated[float, msgspec.Meta(ge=0)]
 Fraction = Annotated[float, msgspec.Meta(ge=0, le=1)]
@@ -250,14 +252,9 @@ def load_config(path: Path | None, *, overrides: dict[str, Any] | None = None) -
         source = "<built-in sim config>"
     else:
         source = str(path)
+        text = read_user_text(Path(path), "config file", ConfigError)
         try:
-            data = tomllib.loads(Path(path).read_text())
-        except FileNotFoundError:
-            raise ConfigError(f"{source}: no such config file") from None
-        except IsADirectoryError:
-            raise ConfigError(f"{source}: is a directory, not a config file") from None
-        except UnicodeDecodeError:
-            raise ConfigError(f"{source}: not a text file") from None
+            data = tomllib.loads(text)
         except tomllib.TOMLDecodeError as e:
             raise ConfigError(f"{source}: not valid TOML: {e}") from None
     _merge(data, overrides or {})

@@ -18,6 +18,8 @@ import tomllib
 from dataclasses import dataclass
 from pathlib import Path
 
+from shared.textfile import read_user_text
+
 
 @dataclass(frozen=True)
 class Segment:
@@ -59,10 +61,9 @@ def pattern(name: str) -> list[Segment]:
 
 
 def load_script(path: Path) -> list[Segment]:
+    text = read_user_text(Path(path), "drive script", ScriptError)
     try:
-        data = tomllib.loads(Path(path).read_text())
-    except FileNotFoundError:
-        raise ScriptError(f"{path}: no such drive script") from None
+        data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as e:
         raise ScriptError(f"{path}: not valid TOML: {e}") from None
     raw = data.get("segments")

@@ -20,6 +20,8 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
+from shared.textfile import read_user_text
+
 ARUCO_DICTIONARIES = (
     "DICT_4X4_50",
     "DICT_4X4_100",
@@ -186,10 +188,9 @@ def parse_survey(data: dict[str, Any], source: str) -> Survey:
 
 
 def load_survey(path: Path) -> Survey:
+    text = read_user_text(Path(path), "survey file", SurveyError)
     try:
-        data = tomllib.loads(Path(path).read_text())
-    except FileNotFoundError:
-        raise SurveyError(f"{path}: no such survey file") from None
+        data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as e:
         raise SurveyError(f"{path}: not valid TOML: {e}") from None
     return parse_survey(data, str(path))

@@ -40,6 +40,7 @@ import numpy.typing as npt
 
 from shared.atomic import write_atomic
 from shared.charuco_board import DEFAULT_BOARD, BoardSpec
+from shared.textfile import read_user_text
 
 F64 = npt.NDArray[np.float64]
 
@@ -396,14 +397,9 @@ def _matrix(src: str, data: dict[str, Any], key: str, shape: tuple[int, ...] | N
 def load_camera(path: Path) -> CameraIntrinsics:
     """Read a camera file written by ``station calibrate-camera``."""
     src = str(path)
+    text = read_user_text(Path(path), "camera file", CameraFileError)
     try:
-        data = json.loads(Path(path).read_text())
-    except FileNotFoundError:
-        raise CameraFileError(f"{src}: no such camera file") from None
-    except IsADirectoryError:
-        raise CameraFileError(f"{src}: is a folder, not a camera file") from None
-    except UnicodeDecodeError:
-        raise CameraFileError(f"{src}: not a text file") from None
+        data = json.loads(text)
     except json.JSONDecodeError as e:
         raise CameraFileError(f"{src}: not valid JSON: {e}") from None
     if not isinstance(data, dict):

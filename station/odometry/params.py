@@ -23,6 +23,7 @@ import tomllib
 from pathlib import Path
 from typing import Any, TypeVar
 
+from shared.textfile import read_user_text
 from station.odometry.source import OdometryError, OdometryInput
 
 
@@ -139,14 +140,9 @@ def make_params(
 
 def read_params_file(path: Path) -> dict[str, Any]:
     """A flat TOML table of parameter overrides."""
+    text = read_user_text(Path(path), "params file", OdometryError)
     try:
-        data = tomllib.loads(Path(path).read_text())
-    except FileNotFoundError:
-        raise OdometryError(f"{path}: no such params file") from None
-    except IsADirectoryError:
-        raise OdometryError(f"{path}: is a folder, not a params file") from None
-    except UnicodeDecodeError:
-        raise OdometryError(f"{path}: not a text file") from None
+        data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as e:
         raise OdometryError(f"{path}: not valid TOML: {e}") from None
     for key, value in data.items():
