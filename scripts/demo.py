@@ -4,7 +4,7 @@
 2. ``robotd`` on the simulated rig, bound to loopback;
 3. ``station drive --script examples/demo-path.toml --record demo``: about a
    minute of scripted driving while the robot records a session;
-   (after a short UMBmark square, the session the kinematics are calibrated on);
+   (after a figure eight, the session the kinematics are calibrated on);
 4. ``station pull --all``: the archives are downloaded, verified (SHA-256) and unpacked;
 5. ``station inspect`` on the local copies;
 6. ``station process``: ground truth from the overhead camera, every odometry
@@ -132,6 +132,9 @@ def main() -> int:
         )
         demo.wait_for_robot()
         demo.run("station.cli", "status")
+        # a figure eight first (steady turns both ways, and it stays in the arena from the
+        # middle): the session the kinematics are calibrated on
+        demo.run("station.cli", "drive", "--pattern", "figure8", "--record", "calibration")
         demo.run("station.cli", "drive", "--script", str(args.script), "--record", "demo")
         pulled = json.loads(demo.run("station.cli", "pull", "--all", "--json", capture=True))
         for p in pulled:
@@ -141,7 +144,9 @@ def main() -> int:
             )
         for p in pulled:
             demo.run("station.cli", "inspect", p["path"])
-        print(f"demo: done; the data is in {root}")
+        report = root / "report"
+        demo.run("station.cli", "process", *[p["path"] for p in pulled], "-o", str(report))
+        print(f"demo: done; the data is in {root}; the report is {report / 'report.html'}")
         return 0
     except subprocess.CalledProcessError as e:
         print(f"demo: {' '.join(map(str, e.cmd))} failed with {e.returncode}", file=sys.stderr)

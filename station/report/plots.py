@@ -61,6 +61,7 @@ def all_methods_figure(s: SessionResult) -> bytes:
     pad = 0.75
     ax.set_xlim(float(np.min(s.gt.x)) - pad, float(np.max(s.gt.x)) + pad)
     ax.set_ylim(float(np.min(s.gt.y)) - pad, float(np.max(s.gt.y)) + pad)
+    ax.set_aspect("equal", adjustable="box")
     ax.set_title(f"every method, anchored at the first pose: {s.session_id}")
     ax.legend(fontsize=7, loc="best")
     fig.tight_layout()
