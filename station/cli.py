@@ -635,8 +635,10 @@ def build_parser() -> argparse.ArgumentParser:
     tr.set_defaults(func=cmd_train)
 
     from station.lidar.command import add_import_parser
+    from station.lidar.map_command import add_map_parser
 
     add_import_parser(sub)
+    add_map_parser(sub)
     return p
 
 

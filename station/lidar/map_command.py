@@ -1,0 +1,105 @@
+"""``station map SESSION_DIR|LOG [--poses SOURCE] -o DIR``: an occupancy grid from any poses.
+
+Poses: ``log`` (a CARMEN log's own corrected poses), ``truth`` (a simulated
+session's truth), a TUM file (ground truth from ``station groundtruth``, any
+odometry), or the name of an odometry method run on the session. Writes the
+map in ROS map_server format (PGM + YAML) and a PNG with the trajectory.
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from shared.session import SessionReader
+from shared.trajectory import Trajectory, read_tum
+from station.lidar.carmen import read_carmen
+from station.lidar.grid import OccupancyGrid, save_map_server, save_png
+from station.lidar.scans import Scan2D, session_scans
+
+
+def add_map_parser(sub: Any) -> None:
+    p = sub.add_parser("map", help="occupancy-grid map (ROS map_server PGM + YAML, and PNG)")
+    p.add_argument("source", type=Path, metavar="SESSION_DIR|LOG")
+    p.add_argument(
+        "--poses",
+        default="",
+        help="log | truth | FILE.tum | an odometry method "
+        "(default: log for a CARMEN log, truth for a simulated session)",
+    )
+    p.add_argument("--resolution", type=float, default=0.05, help="m per cell")
+    p.add_argument("-o", "--out", type=Path, required=True, help="output folder")
+    p.set_defaults(func=cmd_map)
+
+
+def _at(traj: Trajectory, t_ns: np.ndarray) -> np.ndarray:
+    """Poses at the scan times, interpolated (heading unwrapped); NaN outside the trajectory."""
+    t = traj.t_ns.astype(np.float64)
+    q = t_ns.astype(np.float64)
+    out = np.c_[
+        np.interp(q, t, traj.x), np.interp(q, t, traj.y), np.interp(q, t, np.unwrap(traj.theta))
+    ]
+    out[(q < t[0]) | (q > t[-1])] = np.nan
+    return out
+
+
+def _session_poses(folder: Path, poses: str, t_ns: np.ndarray) -> np.ndarray:
+    if poses in ("", "truth"):
+        truth = SessionReader(folder).sim_truth()
+        if truth is None:
+            raise ValueError(f"{folder}: no simulation truth: pass --poses FILE.tum or a method")
+        return _at(Trajectory(truth.t_ns, truth.x, truth.y, truth.theta), t_ns)
+    if poses.endswith(".tum") or Path(poses).is_file():
+        return _at(read_tum(Path(poses)), t_ns)
+    from station.odometry.methods import get_method
+    from station.odometry.source import load_session
+
+    method = get_method(poses)
+    est = method.run(load_session(folder))
+    truth = SessionReader(folder).sim_truth()
+    if truth is not None:
+        # odometry starts at the origin: start it where the robot really was, as a run
+        # started at a known pose would, so that its map lies in the arena's frame
+        from station.evaluation import align_origin
+
+        gt = Trajectory(truth.t_ns, truth.x, truth.y, truth.theta)
+        est = align_origin(gt, est).apply(est)
+    return _at(est, t_ns)
+
+
+def cmd_map(args: argparse.Namespace) -> int:
+    src: Path = args.source
+    scans: list[Scan2D]
+    if src.is_dir():
+        scans = session_scans(src)
+        if not scans:
+            raise ValueError(f"{src}: the session has no LiDAR scans")
+        t = np.array([s.t_ns for s in scans], dtype=np.int64)
+        poses = _session_poses(src, args.poses, t)
+        label = args.poses or "truth"
+    else:
+        log = read_carmen(src)
+        scans = log.scans
+        if args.poses not in ("", "log"):
+            t = np.array([s.t_ns for s in scans], dtype=np.int64)
+            poses = _at(read_tum(Path(args.poses)), t)
+        else:
+            poses = np.array([s.pose for s in scans], dtype=np.float64)
+        label = args.poses or "the log's corrected poses"
+    keep = np.flatnonzero(np.isfinite(poses).all(axis=1))
+    if len(keep) == 0:
+        raise ValueError(f"{src}: no scan has a pose from {label}")
+    kept = [scans[i] for i in keep]
+    pose_list = [tuple(float(v) for v in poses[i]) for i in keep]
+    grid = OccupancyGrid.from_scans(kept, pose_list, resolution=args.resolution)  # type: ignore[arg-type]
+    args.out.mkdir(parents=True, exist_ok=True)
+    pgm, yaml = save_map_server(grid, args.out, "map")
+    png = args.out / "map.png"
+    save_png(grid, png, trajectory_xy=poses[keep, :2], title=f"{src.name}: poses from {label}")
+    print(
+        f"map from {len(kept)} scans ({label}), {args.resolution:g} m cells: {pgm}, {yaml}, {png}"
+    )
+    return 0
