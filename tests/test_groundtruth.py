@@ -244,3 +244,45 @@ def test_bad_survey_file_is_a_clear_error(session: Path, tmp_path: Path) -> None
         f"station: {bad}: floor_markers[0]: give either 'center' (and 'rotation_deg') or 'corners'"
     )
     assert not (tmp_path / "o" / "groundtruth.csv").exists()
+
+
+def test_a_bumped_camera_is_detected_and_recalibrated(tmp_path: Path) -> None:
+    """Half way through, the camera turns by half a degree: the floor markers move in the image."""
+    import msgspec
+
+    from station.groundtruth.pipeline import Options, run_random_access
+    from station.groundtruth.sources import ImageFolderFrames
+
+    cfg = load_config(None)
+    survey = load_survey(DEFAULT_SURVEY)
+    before = CameraModel.from_config(cfg.sim.camera, 1920, 1080)
+    bumped_cam = msgspec.structs.replace(cfg.sim.camera, yaw_deg=cfg.sim.camera.yaw_deg + 0.5)
+    after = CameraModel.from_config(bumped_cam, 1920, 1080)
+    folder = tmp_path / "frames"
+    folder.mkdir()
+    poses = [(0.8 + 0.04 * k, 0.6 + 0.01 * k, 0.05 * k) for k in range(40)]
+    renders = [
+        OverheadRenderer(
+            model,
+            survey,
+            cfg.sim.robot,
+            noise_sigma=2.0,
+            exposure_ms=0.0,
+            supersample=2,
+            jpeg_quality=90,
+            rng=np.random.default_rng(seed),
+        )
+        for seed, model in enumerate((before, after))
+    ]
+    for k, pose in enumerate(poses):
+        render = renders[0 if k < 20 else 1]
+        (folder / f"{k:04d}.jpg").write_bytes(render.render_jpeg(pose, (0.0, 0.0)))
+    src = ImageFolderFrames(folder, None, fps=10.0)
+    gt = run_random_access(src, survey, None, Options(workers=1, bump_check_s=0.5))
+    assert [b["frame"] for b in gt.bumps] == [20], gt.bumps
+    assert [(s.start, s.stop) for s in gt.segments] == [(0, 20), (20, 40)]
+    assert any("camera moved at frame 20" in w for w in gt.warnings)
+    # each half measured with its own calibration: the poses stay right after the bump
+    tr = gt.track
+    err = [math.hypot(tr.x[k] - p[0], tr.y[k] - p[1]) for k, p in enumerate(poses)]
+    assert max(err) < 0.005, err

@@ -155,7 +155,11 @@ def run_random_access(
     )
     # bumped camera: the floor markers moved in the image
     detector = make_detector(survey.dictionary)
-    ref = cal.observations.median()
+    # the reference is where the markers were at the start (not the calibration's median,
+    # which would mix the views before and after a bump)
+    ref = observe_floor(
+        (g for i in range(min(n, 5)) if (g := source.gray(i)) is not None), survey
+    ).median()
     step = max(1, int(np.searchsorted(times, times[0] + opts.bump_check_s * 1e9)))
     bumps: list[dict[str, float]] = []
     starts = [0]
@@ -179,9 +183,10 @@ def run_random_access(
     segments: list[Segment] = []
     for k, start in enumerate(starts):
         stop = starts[k + 1] if k + 1 < len(starts) else n
-        if k == 0 and len(starts) == 1:
+        if len(starts) == 1:
             segments.append(Segment(start, stop, cal))
             continue
+        # the camera moved: every stretch gets a calibration of its own frames only
         try:
             c = _calibrate_range(
                 (
