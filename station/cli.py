@@ -654,6 +654,10 @@ def build_parser() -> argparse.ArgumentParser:
 
     add_import_parser(sub)
     add_map_parser(sub)
+
+    from station.interop.command import add_export_parser
+
+    add_export_parser(sub)
     return p
 
 

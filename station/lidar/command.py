@@ -11,7 +11,7 @@ from shared.trajectory import Trajectory, write_tum
 
 
 def add_import_parser(sub: Any) -> None:
-    imp = sub.add_parser("import", help="read external data sets (CARMEN LiDAR logs)")
+    imp = sub.add_parser("import", help="read external data sets (CARMEN LiDAR logs, ROS bags)")
     isub = imp.add_subparsers(dest="import_command", required=True)
     c = isub.add_parser("carmen", help="read a CARMEN log (FLASER, ROBOTLASER1, ODOM, PARAM)")
     c.add_argument("file", type=Path, metavar="FILE", help="the log (.log or .log.gz)")
@@ -19,6 +19,10 @@ def add_import_parser(sub: Any) -> None:
     c.add_argument("--poses", type=Path, metavar="FILE.tum", help="write the scans' log poses")
     c.add_argument("--icp", type=Path, metavar="FILE.tum", help="write ICP odometry (TUM)")
     c.set_defaults(func=run_import)
+
+    from station.interop.import_command import add_rosbag_parser
+
+    add_rosbag_parser(isub)
 
 
 def run_import(args: argparse.Namespace) -> int:

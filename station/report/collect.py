@@ -81,6 +81,7 @@ def ground_truth(
             "held_out_residual_mm": {str(k): v * 1e3 for k, v in cal.cv.held_out.items()},
             "flagged_markers": cal.flagged,
             "camera_height_m": cal.mapping.camera_height,
+            "camera_position_m": [float(v) for v in cal.mapping.camera.center],
             "intrinsics": cal.intrinsics.source,
             "warnings": gt.warnings,
         }

@@ -1,0 +1,400 @@
+"""ROS 2 bags out and ROS bags in: read back with rosbags and with the mcap reader.
+
+One short simulated session (camera, LiDAR, IMU, encoders) is processed,
+exported as a bag, CSV and trajectories, and read back; a bag the test
+writes itself, with its own topic names and raw images, is imported and
+gives the native session's ground truth and odometry.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import subprocess
+import sys
+from collections import defaultdict
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+from mcap.reader import make_reader
+from rosbags.highlevel import AnyReader
+from rosbags.rosbag2 import StoragePlugin, Writer
+from ruamel.yaml import YAML
+
+from shared.session import SessionReader
+from shared.trajectory import read_tum
+from station.interop import messages as m
+from station.interop.timebase import Timebase
+from station.odometry.methods import METHODS
+from station.odometry.source import load_session
+from tests.conftest import cli_env, robotd, station
+
+PROCESSED = ("rotary", "rotary+gyro")  # cheap ones: the bag's content is what is tested
+ROBOT_TOML = """\
+[drive]
+track_width = 0.36
+[sim.robot]
+track_width = 0.36
+sprocket_radius = 0.03
+motor_time_constant = 0.12
+[sim.encoders]
+rotary_counts_per_rev = 80
+optical_counts_per_rev = 40
+[sim.imu]
+gyro_noise = 0.0015
+"""
+
+
+@pytest.fixture(scope="module")
+def native(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
+    root = tmp_path_factory.mktemp("ros")
+    cfg = root / "small.toml"
+    cfg.write_text("[devices.camera]\nwidth = 1280\nheight = 720\n")
+    script = root / "arc.drive.toml"  # forward, then an arc, back and forth (the optical sign)
+    script.write_text(
+        "".join(
+            f"[[segments]]\nlinear = {v}\nangular = {w}\nduration = {d}\n"
+            for v, w, d in ((0.3, 0.0, 1.2), (0.25, 0.9, 1.3), (-0.25, -0.5, 1.0))
+        )
+    )
+    session = root / "native"
+    r = robotd(
+        "simulate",
+        "--duration",
+        "3.5",
+        "--seed",
+        "4",
+        "--config",
+        str(cfg),
+        "--drive-script",
+        str(script),
+        "--out",
+        str(session),
+        "-q",
+    )
+    assert r.returncode == 0, r.stderr
+    results = root / "results"
+    p = station("process", str(session), "-o", str(results), "--methods", ",".join(PROCESSED))
+    assert p.returncode == 0, p.stderr
+    bag = root / "bag"
+    e = station("export", str(session), "-o", str(bag), "--results", str(results), "--json")
+    assert e.returncode == 0, e.stderr
+    return {"root": root, "session": session, "results": results, "bag": bag}
+
+
+def _session_counts(folder: Path) -> dict[str, int]:
+    n: dict[str, int] = defaultdict(int)
+    last_drive = None
+    for r in SessionReader(folder):
+        n["/camera/image/compressed"] += r.camera is not None
+        n["/imu/data_raw"] += len(r.raw_imu.as_arrays()[0]) if r.raw_imu else 0
+        n["/joint_states"] += len(r.raw_encoders.as_arrays()[0]) if r.raw_encoders else 0
+        n["/scan"] += len(r.lidar)
+        n["/diagnostics"] += bool(r.health)
+        if r.drive is not None and (last_drive is None or r.drive.t_ns > last_drive):
+            last_drive = r.drive.t_ns
+            n["/cmd_vel"] += 1
+            n["/cmd_vel_limited"] += 1
+    return dict(n)
+
+
+def test_bag_reads_back_with_rosbags_and_mcap(native: dict[str, Path]) -> None:
+    session, bag = native["session"], native["bag"]
+    records = SessionReader(session).records()
+    clock = Timebase(SessionReader(session).manifest)
+    expected = _session_counts(session)
+    truth_poses = len(read_tum(native["results"] / "native" / "groundtruth.tum"))
+    expected |= {"/groundtruth/odom": truth_poses, "/groundtruth/path": 1, "/tf_static": 1}
+    expected |= {"/map": 1, "/tf": len(records)}
+    for name in ("rotary", "rotary_gyro"):
+        expected |= {f"/odometry/{name}/odom": len(records), f"/odometry/{name}/path": 1}
+        expected |= {f"/map/{name}": 1}
+
+    # rosbags: counts, header stamps strictly increasing, the payloads equal the record's
+    stamps: dict[str, list[int]] = defaultdict(list)
+    jpegs: list[bytes] = []
+    imu_msgs, scans = [], []
+    with AnyReader([bag]) as reader:
+        counts = {c.topic: c.msgcount for c in reader.connections}
+        for conn, log_t, raw in reader.messages():
+            msg = reader.deserialize(raw, conn.msgtype)
+            if hasattr(msg, "header"):
+                assert m.stamp_ns(msg) == log_t, conn.topic  # log time = capture time
+            stamps[conn.topic].append(log_t)
+            if conn.topic == "/camera/image/compressed":
+                assert msg.format == "jpeg" and msg.header.frame_id == "camera"
+                jpegs.append(bytes(msg.data))
+            elif conn.topic == "/imu/data_raw":
+                imu_msgs.append(msg)
+            elif conn.topic == "/scan":
+                scans.append(msg)
+            elif conn.topic == "/tf_static":
+                frames = {(t.header.frame_id, t.child_frame_id) for t in msg.transforms}
+                assert {("base_link", "laser"), ("map", "odom"), ("map", "camera")} <= frames
+    assert counts == expected
+    for topic, ts in stamps.items():
+        assert np.all(np.diff(ts) > 0), topic
+    assert jpegs == [r.camera.data for r in records if r.camera is not None]
+    # an IMU sample: the 7th raw one of record 5
+    t, g, a = records[5].raw_imu.as_arrays()  # type: ignore[union-attr]
+    before = sum(len(r.raw_imu.as_arrays()[0]) for r in records[:5])  # type: ignore[union-attr]
+    msg = imu_msgs[before + 6]
+    assert m.stamp_ns(msg) == clock(t[6])
+    got = msg.angular_velocity
+    assert [got.x, got.y, got.z] == g[6].tolist()
+    got = msg.linear_acceleration
+    assert [got.x, got.y, got.z] == a[6].tolist()
+    assert msg.header.frame_id == "base_link" and msg.orientation_covariance[0] == -1
+    # a scan: the first one, ranges with no return as +inf, beam times kept
+    first = next(s for r in records for s in r.lidar)
+    angles, ranges = first.as_arrays()
+    sm = scans[0]
+    assert m.stamp_ns(sm) == clock(first.t_start_ns)
+    assert sm.time_increment == pytest.approx(
+        (first.t_end_ns - first.t_start_ns) / 1e9 / (len(ranges) - 1), rel=1e-6
+    )
+    want = np.where(ranges > 0, ranges, np.inf).astype(np.float32)
+    assert np.array_equal(np.asarray(sm.ranges), want)
+    got_a = sm.angle_min + sm.angle_increment * np.arange(len(ranges))
+    assert np.allclose(got_a, angles, atol=1e-5)
+    assert np.isinf(want).any()  # the scan has a dropout to check
+
+    # the mcap reader (no rosbags): the same counts and times, the same JPEG bytes
+    per_topic: dict[str, list[int]] = defaultdict(list)
+    mcap_jpegs = []
+    (mcap_file,) = bag.glob("*.mcap")
+    with open(mcap_file, "rb") as f:
+        for schema, channel, message in make_reader(f).iter_messages():
+            assert channel.message_encoding == "cdr" and schema is not None
+            assert schema.encoding == "ros2msg"
+            per_topic[channel.topic].append(message.log_time)
+            if channel.topic == "/camera/image/compressed":
+                mcap_jpegs.append(
+                    bytes(m.deserialize(message.data, "sensor_msgs/msg/CompressedImage").data)
+                )
+    assert {k: len(v) for k, v in per_topic.items()} == expected
+    assert per_topic == stamps
+    assert mcap_jpegs == jpegs
+
+    meta = YAML(typ="safe").load((bag / "metadata.yaml").read_text())
+    info = meta["rosbag2_bagfile_information"]
+    listed = {
+        t["topic_metadata"]["name"]: t["message_count"] for t in info["topics_with_message_count"]
+    }
+    assert listed == expected
+    assert info["storage_identifier"] == "mcap"
+    assert info["relative_file_paths"] == [mcap_file.name]
+
+
+def test_csv_and_trajectory_exports(native: dict[str, Path]) -> None:
+    root, session, results = native["root"], native["session"], native["results"]
+    out = root / "csv"
+    p = station(
+        "export", str(session), "--format", "csv", "-o", str(out), "--results", str(results)
+    )
+    assert p.returncode == 0, p.stderr
+    expected = _session_counts(session)
+
+    def rows(name: str) -> list[dict[str, str]]:
+        with open(out / name, newline="") as f:
+            return list(csv.DictReader(f))
+
+    imu = rows("imu.csv")
+    assert len(imu) == expected["/imu/data_raw"]
+    assert len(rows("encoders.csv")) == expected["/joint_states"]
+    assert len(rows("frames.csv")) == expected["/camera/image/compressed"]
+    assert len(rows("drive.csv")) == expected["/cmd_vel"]
+    lidar = rows("lidar.csv")
+    assert len({r["scan"] for r in lidar}) == expected["/scan"]
+    rec0 = SessionReader(session).records()[0]
+    t, g, _a = rec0.raw_imu.as_arrays()  # type: ignore[union-attr]
+    assert int(imu[0]["t_ns"]) == t[0] and float(imu[0]["gyro_z"]) == g[0, 2]
+    poses = rows("poses.csv")
+    assert {r["source"] for r in poses} == {"groundtruth", "rotary", "rotary_gyro"}
+
+    for fmt in ("tum", "kitti"):
+        d = root / fmt
+        p = station(
+            "export", str(session), "--format", fmt, "-o", str(d), "--results", str(results)
+        )
+        assert p.returncode == 0, p.stderr
+    gt = read_tum(results / "native" / "groundtruth.tum")
+    back = read_tum(root / "tum" / "groundtruth.tum")
+    assert np.array_equal(back.t_ns, gt.t_ns) and np.array_equal(back.x, gt.x)
+    kitti = np.loadtxt(root / "kitti" / "groundtruth.txt")
+    assert kitti.shape == (len(gt), 12)
+    assert np.allclose(kitti[:, 3], gt.x) and np.allclose(kitti[:, 7], gt.y)
+    assert np.allclose(
+        np.arctan2(kitti[:, 4], kitti[:, 0]), np.arctan2(np.sin(gt.theta), np.cos(gt.theta))
+    )
+
+
+def test_export_refuses_bad_input_in_one_line(native: dict[str, Path], tmp_path: Path) -> None:
+    session = native["session"]
+    keep = tmp_path / "taken"
+    keep.mkdir()
+    (keep / "precious.txt").write_text("mine")
+    p = station("export", str(session), "-o", str(keep))
+    assert p.returncode == 2 and "already exists" in p.stderr and len(p.stderr.splitlines()) == 1
+    assert (keep / "precious.txt").read_text() == "mine"
+    p = station("export", str(tmp_path), "-o", str(tmp_path / "x"))
+    assert p.returncode == 2 and "no manifest" in p.stderr and not (tmp_path / "x").exists()
+    bad = tmp_path / "results"
+    bad.mkdir()
+    (bad / "results.json").write_text('{"sessions": [')
+    p = station("export", str(session), "-o", str(tmp_path / "y"), "--results", str(bad))
+    assert p.returncode == 2 and "results.json: not valid JSON" in p.stderr
+    assert not list(tmp_path.glob(".y*")) and not (tmp_path / "y").exists()
+
+
+def _write_foreign_bag(session: Path, bag: Path) -> None:
+    """Another robot's recording: its own topic names, raw BGR images, sqlite3 storage."""
+    records = SessionReader(session).records()
+    channels = SessionReader(session).manifest.encoder_channels
+    ts = m.typestore()
+    with Writer(bag, version=8, storage_plugin=StoragePlugin.SQLITE3) as w:
+        conns = {
+            name: w.add_connection(name, msgtype, typestore=ts)
+            for name, msgtype in (
+                ("/overhead/image_raw", "sensor_msgs/msg/Image"),
+                ("/front/image_raw", "sensor_msgs/msg/Image"),  # a decoy the option overrides
+                ("/mpu/imu", "sensor_msgs/msg/Imu"),
+                ("/wheels/ticks", "sensor_msgs/msg/JointState"),
+                ("/rplidar/scan", "sensor_msgs/msg/LaserScan"),
+                ("/teleop/cmd", "geometry_msgs/msg/TwistStamped"),
+            )
+        }
+        Image = ts.types["sensor_msgs/msg/Image"]
+
+        def put(topic: str, t: int, msg: object) -> None:
+            w.write(conns[topic], t, m.serialize(msg))
+
+        for r in records:
+            if r.raw_imu is not None:
+                for t, g, a in zip(*r.raw_imu.as_arrays(), strict=True):
+                    put("/mpu/imu", int(t), m.imu(int(t), g, a))
+            if r.raw_encoders is not None:
+                for t, c in zip(*r.raw_encoders.as_arrays(), strict=True):
+                    put("/wheels/ticks", int(t), m.joint_state(int(t), list(channels), c))
+            for s in r.lidar:
+                a, rng = s.as_arrays()
+                put(
+                    "/rplidar/scan",
+                    s.t_start_ns,
+                    m.laser_scan(s.t_start_ns, s.t_end_ns, a, rng, 0.15, 8.0),
+                )
+            if r.drive is not None:
+                # this robot logs the command in effect with each frame (as odomlab's records do)
+                put("/teleop/cmd", r.t_ns, m.twist_stamped(r.t_ns, r.drive.linear, r.drive.angular))
+            assert r.camera is not None
+            bgr = cv2.imdecode(np.frombuffer(r.camera.data, np.uint8), cv2.IMREAD_COLOR)
+            h, wd = bgr.shape[:2]
+            img = Image(
+                header=m.header(r.camera.t_ns, "overhead"),
+                height=h,
+                width=wd,
+                encoding="bgr8",
+                is_bigendian=0,
+                step=wd * 3,
+                data=bgr.reshape(-1),
+            )
+            put("/overhead/image_raw", r.camera.t_ns, img)
+            put("/front/image_raw", r.camera.t_ns + 1, img)
+
+
+def test_a_foreign_bag_imports_into_the_same_results(native: dict[str, Path]) -> None:
+    root, session = native["root"], native["session"]
+    bag = root / "foreign"
+    _write_foreign_bag(session, bag)
+    survey = root / "survey.toml"
+    survey.write_text((Path(__file__).parents[1] / "shared/data/arena_sim.toml").read_text())
+    robot_cfg = root / "robot.toml"
+    robot_cfg.write_text(ROBOT_TOML)
+    out = root / "imported"
+    p = station(
+        "import",
+        "rosbag",
+        str(out),
+        str(bag),
+        "--survey",
+        str(survey),
+        "--robot-config",
+        str(robot_cfg),
+        "--camera-topic",
+        "/overhead/image_raw",
+        "--json",
+    )
+    assert p.returncode == 0, p.stderr
+    info = json.loads(p.stdout)
+    assert info["topics"] == {
+        "camera": "/overhead/image_raw",
+        "imu": "/mpu/imu",
+        "scan": "/rplidar/scan",
+        "joint": "/wheels/ticks",
+        "cmd": "/teleop/cmd",
+    }
+    procs = [
+        subprocess.Popen(
+            [
+                sys.executable,
+                "-m",
+                "station.cli",
+                "groundtruth",
+                str(s),
+                "-o",
+                str(root / f"gt-{s.name}"),
+            ],
+            env=cli_env(),
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.PIPE,
+            text=True,
+        )
+        for s in (session, out)
+    ]
+    for proc in procs:
+        _, err = proc.communicate(timeout=300)
+        assert proc.returncode == 0, err
+    a = read_tum(root / "gt-native" / "groundtruth.tum")
+    b = read_tum(root / "gt-imported" / "groundtruth.tum")
+    assert len(a) == len(b) == len(SessionReader(session).records())
+    assert np.array_equal(a.t_ns, b.t_ns)
+    assert np.hypot(a.x - b.x, a.y - b.y).max() < 1e-3
+    # odometry: every method that does not match scans (ICP, which does, moves by a few mm:
+    # a LaserScan's angles are float32 from angle_min + i * angle_increment)
+    native_in, imported_in = load_session(session), load_session(out)
+    for method in ("rotary", "optical", "imu", "rotary+gyro", "ekf"):
+        # what station odometry SESSION --method NAME runs, in this process (it is quicker)
+        meth = METHODS[method]
+        assert meth.params_for(native_in) == meth.params_for(imported_in), method
+        a = meth.run(native_in, meth.params_for(native_in))
+        b = meth.run(imported_in, meth.params_for(imported_in))
+        assert np.array_equal(a.t_ns, b.t_ns), method
+        assert np.hypot(a.x - b.x, a.y - b.y).max() < 1e-3, method
+        # the heading but at the last record: the robot interpolated its last reading with a
+        # sample captured after the last frame, which the recording (and so the bag) ends before
+        dth = np.remainder(a.theta - b.theta + math.pi, math.tau) - math.pi
+        assert np.abs(dth[:-1]).max() < 1e-3, method
+
+
+def test_import_refuses_what_it_cannot_use(native: dict[str, Path], tmp_path: Path) -> None:
+    survey = Path(__file__).parents[1] / "shared/data/arena_sim.toml"
+    junk = tmp_path / "junk.mcap"
+    junk.write_bytes(b"\x89MCAP0\r\n" + b"\x00" * 40)
+    p = station("import", "rosbag", str(tmp_path / "s"), str(junk), "--survey", str(survey))
+    assert p.returncode == 2 and "not a readable ROS bag" in p.stderr
+    assert not (tmp_path / "s").exists()
+    p = station(
+        "import",
+        "rosbag",
+        str(tmp_path / "s"),
+        str(native["bag"]),
+        "--survey",
+        str(survey),
+        "--imu-topic",
+        "/scan",
+    )
+    assert p.returncode == 2 and "--imu-topic /scan: is sensor_msgs/msg/LaserScan" in p.stderr
+    assert not list(tmp_path.glob("*s*partial"))
