@@ -53,8 +53,23 @@ def _add_config_args(p: argparse.ArgumentParser) -> None:
 
 def _add_drive_args(p: argparse.ArgumentParser) -> None:
     g = p.add_mutually_exclusive_group()
-    g.add_argument("--drive", choices=DRIVE_CHOICES, help="drive a built-in pattern")
-    g.add_argument("--drive-script", type=Path, help="drive a script of segments (TOML)")
+    # --pattern / --script as in `station drive`; --drive / --drive-script kept as aliases
+    g.add_argument(
+        "--pattern",
+        "--drive",
+        dest="drive",
+        choices=DRIVE_CHOICES,
+        metavar="NAME",
+        help=f"drive a built-in pattern: {', '.join(DRIVE_CHOICES)} (simulate's default: random)",
+    )
+    g.add_argument(
+        "--script",
+        "--drive-script",
+        dest="drive_script",
+        type=Path,
+        metavar="FILE",
+        help="drive a script of segments (TOML)",
+    )
 
 
 def cmd_run(args: argparse.Namespace) -> int:

@@ -6,21 +6,37 @@ import argparse
 import json
 import sys
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
-import msgspec
-from rich.console import Console
-from rich.live import Live
-from rich.table import Table
+from shared import __version__
 
-from shared.keys import KeyFileError
-from shared.recordlog import LogFormatError
-from station.config import StationConfig, StationConfigError, load_station_config
+if TYPE_CHECKING:
+    from station.config import StationConfig
 
-console = Console()
+
+class _LazyConsole:
+    """rich's Console, made on first use (importing rich costs a tenth of ``station --help``)."""
+
+    def __getattr__(self, name: str) -> Any:
+        from rich.console import Console
+
+        real = Console()
+        globals()["console"] = real
+        return getattr(real, name)
+
+
+console: Any = _LazyConsole()
+
+
+def Console(**kw: Any) -> Any:
+    from rich.console import Console as RichConsole
+
+    return RichConsole(**kw)
 
 
 def _print_json(value: Any) -> None:
+    import msgspec
+
     print(json.dumps(msgspec.to_builtins(value), indent=2))
 
 
@@ -31,18 +47,33 @@ def add_link_args(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--config", type=Path, help="station config (default ~/.config/odomlab/station.toml)"
     )
-    p.add_argument("--robot", help="the robot's address")
-    p.add_argument("--control-port", type=int)
-    p.add_argument("--telemetry-port", type=int)
+    p.add_argument("--robot", help="the robot's address (default: the config's, else 127.0.0.1)")
+    p.add_argument(
+        "--control-port", type=int, help="the robot's request port (default: config, else 7711)"
+    )
+    p.add_argument(
+        "--telemetry-port", type=int, help="the robot's telemetry port (default: config, else 7712)"
+    )
     p.add_argument("--robot-key", help="the robot's public key file (pinned)")
-    p.add_argument("--keys-dir", help="folder of station.key / station.key_secret")
-    p.add_argument("--timeout", type=float, dest="timeout_s", help="seconds to wait for a reply")
+    add_keys_dir(p)
+    p.add_argument(
+        "--timeout", type=float, dest="timeout_s", help="seconds to wait for a reply (default 5)"
+    )
     p.add_argument(
         "--insecure", action="store_true", help="no encryption (robot must run --insecure)"
     )
 
 
+def add_keys_dir(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--keys-dir",
+        help="folder of station.key / station.key_secret (default ~/.config/odomlab)",
+    )
+
+
 def station_config(args: argparse.Namespace) -> StationConfig:
+    from station.config import load_station_config
+
     keys = ("robot", "control_port", "telemetry_port", "robot_key", "keys_dir", "timeout_s")
     overrides = {k: getattr(args, k, None) for k in keys}
     if getattr(args, "data_dir", None) is not None:
@@ -62,6 +93,8 @@ def connect(args: argparse.Namespace) -> Any:
 
 
 def cmd_inspect(args: argparse.Namespace) -> int:
+    from rich.table import Table
+
     from station.inspect_session import inspect_session
 
     info = inspect_session(args.session)
@@ -113,6 +146,9 @@ def cmd_keys(args: argparse.Namespace) -> int:
 
 
 def cmd_status(args: argparse.Namespace) -> int:
+    import msgspec
+    from rich.live import Live
+
     from station.telemetry_view import telemetry_table
 
     with connect(args) as client:
@@ -131,24 +167,10 @@ def cmd_status(args: argparse.Namespace) -> int:
                     live.update(telemetry_table(t, title=f"robot {client.cfg.robot}"), refresh=True)
 
 
-def _session_table(rows: list[dict[str, Any]]) -> Table:
-    t = Table(title="sessions on the robot")
-    for col in ("id", "label", "state", "records", "MB", "duration s", "started"):
-        t.add_column(col)
-    for r in rows:
-        t.add_row(
-            r["id"],
-            r["label"],
-            r["state"],
-            str(r["records"]),
-            f"{r['bytes'] / 1e6:.1f}",
-            f"{r['duration_s']:.1f}",
-            r["wall_clock_start"],
-        )
-    return t
-
-
 def cmd_session(args: argparse.Namespace) -> int:
+    from station.session_ids import resolve_session
+    from station.session_view import manifest_table, session_table
+
     with connect(args) as client:
         sub = args.session_command
         if sub == "start":
@@ -158,14 +180,44 @@ def cmd_session(args: argparse.Namespace) -> int:
         elif sub == "list":
             result = client.call("session_list")
             if not args.json:
-                console.print(_session_table(result))
+                console.print(session_table(result))
                 return 0
         else:
-            result = client.call("session_info", id=args.id)
-        if args.json or sub == "info":
+            rows = client.call("session_list")
+            sid = resolve_session(rows, args.id)  # an id, a unique prefix, or a label
+            if sub == "delete":
+                return _delete_session(client, next(r for r in rows if r["id"] == sid), args)
+            result = client.call("session_info", id=sid)
+            if not args.json:
+                console.print(manifest_table(result))
+                return 0
+        if args.json:
             _print_json(result)
         else:
             print(f"{sub}: session {result['id']} ({result['state']}, {result['records']} records)")
+    return 0
+
+
+def _delete_session(client: Any, row: dict[str, Any], args: argparse.Namespace) -> int:
+    """Asks first (or takes --yes); the robot itself refuses the session it is recording."""
+    sid = row["id"]
+    if row["state"] == "recording":
+        raise ValueError(f"session {sid} is recording: stop it first (station session stop)")
+    if not args.yes:
+        if not sys.stdin.isatty():
+            raise ValueError(f"delete {sid}: confirm with --yes (no terminal to ask on)")
+        what = (
+            f"{row['label'] or 'no label'}, {row['records']} records, {row['bytes'] / 1e6:.1f} MB"
+        )
+        answer = input(f"delete session {sid} ({what}) on the robot? [y/N] ")
+        if answer.strip().lower() not in ("y", "yes"):
+            print("not deleted")
+            return 1
+    result = client.call("session_delete", id=sid)
+    if args.json:
+        _print_json(result)
+    else:
+        print(f"deleted session {sid} on the robot")
     return 0
 
 
@@ -194,7 +246,12 @@ def cmd_pull(args: argparse.Namespace) -> int:
     results: list[pull.PullResult] = []
     with connect(args) as client:
         dest = args.dest if args.dest is not None else client.cfg.data_path
-        ids = pull.pullable_sessions(client) if args.all else list(args.ids)
+        if args.all:
+            ids = pull.pullable_sessions(client)
+        else:  # ids, unique prefixes or labels
+            from station.session_ids import resolve_all
+
+            ids = resolve_all(client.call("session_list"), list(args.ids))
         if not ids and not args.json:
             err.print("pull: no closed sessions on the robot")
         bar = Progress(
@@ -282,6 +339,8 @@ def cmd_drive(args: argparse.Namespace) -> int:
 
 def cmd_survey(args: argparse.Namespace) -> int:
     """Check a survey file: exit 1 when it has errors (warnings alone pass)."""
+    from rich.table import Table
+
     from shared.survey import load_survey
     from shared.survey_check import check_survey
 
@@ -338,6 +397,8 @@ def cmd_markers(args: argparse.Namespace) -> int:
 
 def cmd_calibrate_camera(args: argparse.Namespace) -> int:
     """Intrinsics from ChArUco images; the table shows what each image contributed."""
+    from rich.table import Table
+
     from station.camera_calibration import (
         DEFAULT_BOARD,
         calibrate,
@@ -425,12 +486,63 @@ def cmd_train(args: argparse.Namespace) -> int:
 # -- parser -------------------------------------------------------------------------------
 
 
-def build_parser() -> argparse.ArgumentParser:
+class _Subcommands:
+    """Subcommands built only for the command being run, so ``station`` starts fast.
+
+    Every command is listed (its name and help, for ``station --help``), but
+    only the one named on the command line gets its arguments, and only its
+    module is imported: building every parser imported matplotlib, scipy and
+    OpenCV and took seconds.
+    """
+
+    def __init__(self, real: Any, only: str | None) -> None:
+        self.real, self.only = real, only
+
+    def wants(self, name: str) -> bool:
+        if name != self.only:
+            self.real.add_parser(name, help=_LAZY_HELP.get(name))
+        return name == self.only
+
+    def add_parser(self, name: str, **kw: Any) -> argparse.ArgumentParser:
+        if name == self.only:
+            parser: argparse.ArgumentParser = self.real.add_parser(name, **kw)
+            return parser
+        self.real.add_parser(name, help=kw.get("help"))
+        return argparse.ArgumentParser(add_help=False)  # takes the arguments, then is dropped
+
+    def lazy(self, name: str, module: str, function: str) -> None:
+        """Register ``name`` by ``module.function(sub)``, imported only when ``name`` runs."""
+        if self.wants(name):
+            import importlib
+
+            getattr(importlib.import_module(module), function)(self)
+
+
+#: help of the commands whose parser is built in another module (imported only to run them)
+_LAZY_HELP = {
+    "groundtruth": "ground truth from the overhead camera",
+    "process": "ground truth, every odometry method, evaluation, report",
+    "evaluate": "compare an odometry estimate with the ground truth (TUM files): ATE, RPE, drift",
+    "train": "train the paper's odometry networks (PyTorch) on sessions with ground truth",
+    "import": "read external data sets (CARMEN LiDAR logs, ROS bags)",
+    "map": "occupancy-grid map from LiDAR scans and poses (map_server PGM + YAML, PNG)",
+}
+
+
+def _command_of(argv: list[str] | None) -> str | None:
+    """The command named on the command line (the first word that is not an option)."""
+    words = sys.argv[1:] if argv is None else argv
+    return next((w for w in words if not w.startswith("-")), None)
+
+
+def build_parser(only: str | None = None) -> argparse.ArgumentParser:
+    """The parser; with ``only``, that command's arguments alone (the others just listed)."""
     p = argparse.ArgumentParser(prog="station", description="odomlab station (laptop side)")
-    sub = p.add_subparsers(dest="command", required=True)
+    p.add_argument("--version", action="version", version=f"station (odomlab) {__version__}")
+    sub: Any = _Subcommands(p.add_subparsers(dest="command", required=True), only)
 
     ins = sub.add_parser("inspect", help="summarise a session folder")
-    ins.add_argument("session", type=Path, metavar="SESSION_DIR")
+    ins.add_argument("session", type=Path, metavar="SESSION_DIR", help="a session folder")
     ins.add_argument("--json", action="store_true", help="print one JSON object")
     ins.set_defaults(func=cmd_inspect)
 
@@ -438,7 +550,10 @@ def build_parser() -> argparse.ArgumentParser:
     ksub = keys.add_subparsers(dest="keys_command", required=True)
     for name, text in (("init", "make the station's key pair"), ("show", "print the public key")):
         k = ksub.add_parser(name, help=text)
-        add_link_args(k)
+        k.add_argument(  # the keys commands use no network: only where the keys are
+            "--config", type=Path, help="station config (default ~/.config/odomlab/station.toml)"
+        )
+        add_keys_dir(k)
         if name == "init":
             k.add_argument("--force", action="store_true", help="replace an existing key pair")
     keys.set_defaults(func=cmd_keys)
@@ -455,28 +570,30 @@ def build_parser() -> argparse.ArgumentParser:
         ("start", "start recording"),
         ("stop", "stop recording"),
         ("list", "list the robot's sessions"),
-        ("info", "one session's manifest"),
+        ("info", "one session's summary (--json: its whole manifest)"),
+        ("delete", "delete a closed session on the robot (asks first)"),
     ):
         s = ssub.add_parser(name, help=text)
         add_link_args(s)
-        s.add_argument("--json", action="store_true")
+        s.add_argument("--json", action="store_true", help="print the robot's reply as JSON")
         if name == "start":
-            s.add_argument("--label", default="", help="a label for the session")
-        if name == "info":
-            s.add_argument("id", metavar="ID")
+            s.add_argument("--label", default="", help="a label for the session (default none)")
+        if name in ("info", "delete"):
+            s.add_argument(
+                "id", metavar="ID", help="a session id, a unique prefix of one, or a label"
+            )
+        if name == "delete":
+            s.add_argument("--yes", action="store_true", help="do not ask for confirmation")
     ses.set_defaults(func=cmd_session)
 
-    from station.groundtruth.command import add_parser as add_groundtruth
-
-    add_groundtruth(sub)
-
-    from station.report.command import add_parser as add_process
-
-    add_process(sub)
+    sub.lazy("groundtruth", "station.groundtruth.command", "add_parser")
+    sub.lazy("process", "station.report.command", "add_parser")
 
     pl = sub.add_parser("pull", help="download sessions from the robot (resumable, verified)")
     add_link_args(pl)
-    pl.add_argument("ids", nargs="*", metavar="ID", help="session ids")
+    pl.add_argument(
+        "ids", nargs="*", metavar="ID", help="session ids (or unique prefixes, or labels)"
+    )
     pl.add_argument("--all", action="store_true", help="every closed or recovered session")
     pl.add_argument("--dest", type=Path, help="data folder (default: the config's data_dir)")
     pl.add_argument(
@@ -500,8 +617,13 @@ def build_parser() -> argparse.ArgumentParser:
     mk.add_argument("file", type=Path, metavar="FILE", help="the survey (TOML)")
     mk.add_argument("--out", type=Path, required=True, metavar="DIR", help="folder for the pages")
     mk.add_argument("--dpi", type=float, default=300, help="PNG resolution (default 300)")
-    mk.add_argument("--format", choices=("png", "pdf"), default="png")
-    mk.add_argument("--paper", choices=("a4", "letter"), default="a4")
+    mk.add_argument(
+        "--format",
+        choices=("png", "pdf"),
+        default="png",
+        help="one PNG a page, or a PDF (default png)",
+    )
+    mk.add_argument("--paper", choices=("a4", "letter"), default="a4", help="(default a4)")
     mk.set_defaults(func=cmd_markers)
 
     cc = sub.add_parser(
@@ -539,7 +661,8 @@ def build_parser() -> argparse.ArgumentParser:
         type=float,
         default=1.0,
         metavar="F",
-        help="speed factor; patterns/scripts keep their path (durations / F); teleop's start speed",
+        help="speed factor; patterns/scripts keep their path (durations / F); teleop's start "
+        "speed (default 1)",
     )
     dr.add_argument("--record", metavar="LABEL", help="record a session for the whole run")
     dr.add_argument(
@@ -551,52 +674,55 @@ def build_parser() -> argparse.ArgumentParser:
     )
     dr.set_defaults(func=cmd_drive)
 
-    from station import evaluation as evl
+    if sub.wants("evaluate"):  # its module imports numpy: only when it runs
+        from station import evaluation as evl
 
-    ev = sub.add_parser(
-        "evaluate",
-        help="compare an odometry estimate with the ground truth (TUM files): ATE, RPE, drift",
-        description="Poses are paired by nearest timestamp within --max-diff, the estimate is "
-        "aligned once (--align), and every metric is computed on the aligned pairs. The "
-        "evaluation is planar: z and any roll/pitch in the files are ignored.",
-    )
-    ev.add_argument(
-        "gt",
-        type=Path,
-        metavar="GT_FILE",
-        help="the ground truth (TUM), or a CARMEN log (its corrected poses at its scan times, "
-        "as station odometry LOG writes them)",
-    )
-    ev.add_argument("est", type=Path, metavar="EST_FILE", help="the estimate (TUM)")
-    ev.add_argument(
-        "--align",
-        choices=evl.ALIGNMENTS,
-        default="se2",
-        help="none; origin (first matched poses made equal); se2 (least-squares rotation "
-        "+ translation, the ATE's usual alignment; default)",
-    )
-    ev.add_argument(
-        "--max-diff",
-        type=float,
-        default=evl.DEFAULT_MAX_DIFF_S,
-        metavar="S",
-        help=f"largest time difference of a matched pair (default {evl.DEFAULT_MAX_DIFF_S:g} s)",
-    )
-    ev.add_argument(
-        "--rpe-delta",
-        type=float,
-        default=evl.DEFAULT_RPE_DELTA,
-        metavar="D",
-        help=f"RPE pair spacing (default {evl.DEFAULT_RPE_DELTA:g}, in --rpe-unit)",
-    )
-    ev.add_argument(
-        "--rpe-unit",
-        choices=evl.RPE_UNITS,
-        default=evl.DEFAULT_RPE_UNIT,
-        help="m: metres driven along the ground truth (evo's --delta_unit m); s: seconds",
-    )
-    ev.add_argument("--json", action="store_true", help="print one JSON object")
-    ev.set_defaults(func=cmd_evaluate)
+        ev = sub.add_parser(
+            "evaluate",
+            help="compare an odometry estimate with the ground truth (TUM files): ATE, RPE, drift",
+            description="Poses are paired by nearest timestamp within --max-diff, the estimate is "
+            "aligned once (--align), and every metric is computed on the aligned pairs. The "
+            "evaluation is planar: z and any roll/pitch in the files are ignored.",
+        )
+        ev.add_argument(
+            "gt",
+            type=Path,
+            metavar="GT_FILE",
+            help="the ground truth (TUM), or a CARMEN log (its corrected poses at its scan times, "
+            "as station odometry LOG writes them)",
+        )
+        ev.add_argument("est", type=Path, metavar="EST_FILE", help="the estimate (TUM)")
+        ev.add_argument(
+            "--align",
+            choices=evl.ALIGNMENTS,
+            default="se2",
+            help="none; origin (first matched poses made equal); se2 (least-squares rotation "
+            "+ translation, the ATE's usual alignment; default)",
+        )
+        ev.add_argument(
+            "--max-diff",
+            type=float,
+            default=evl.DEFAULT_MAX_DIFF_S,
+            metavar="S",
+            help="largest time difference of a matched pair "
+            f"(default {evl.DEFAULT_MAX_DIFF_S:g} s)",
+        )
+        ev.add_argument(
+            "--rpe-delta",
+            type=float,
+            default=evl.DEFAULT_RPE_DELTA,
+            metavar="D",
+            help=f"RPE pair spacing (default {evl.DEFAULT_RPE_DELTA:g}, in --rpe-unit)",
+        )
+        ev.add_argument(
+            "--rpe-unit",
+            choices=evl.RPE_UNITS,
+            default=evl.DEFAULT_RPE_UNIT,
+            help="m: metres driven along the ground truth (evo's --delta_unit m); s: seconds "
+            "(default m)",
+        )
+        ev.add_argument("--json", action="store_true", help="print one JSON object")
+        ev.set_defaults(func=cmd_evaluate)
 
     od = sub.add_parser(
         "odometry",
@@ -636,24 +762,22 @@ def build_parser() -> argparse.ArgumentParser:
     )
     od.set_defaults(func=cmd_odometry)
 
-    from station.learned.command import add_train_arguments
+    if sub.wants("train"):  # its module imports numpy: only when it runs
+        from station.learned.command import add_train_arguments
 
-    tr = sub.add_parser(
-        "train",
-        help="train the paper's odometry networks (PyTorch) on sessions with ground truth",
-        description="The core paper's network (fully connected 32-32-16-3, ReLU, 10 % dropout) "
-        "per sensor set, trained with teacher forcing on the ground-truth poses. Writes a model "
-        "file (weights, input names, scalers, sensor set, variant, training config) for "
-        "station.learned.load_model / predict_trajectory.",
-    )
-    add_train_arguments(tr)
-    tr.set_defaults(func=cmd_train)
+        tr = sub.add_parser(
+            "train",
+            help="train the paper's odometry networks (PyTorch) on sessions with ground truth",
+            description="The core paper's network (fully connected 32-32-16-3, ReLU, 10 % "
+            "dropout) per sensor set, trained with teacher forcing on the ground-truth poses. "
+            "Writes a model file (weights, input names, scalers, sensor set, variant, training "
+            "config) for station.learned.load_model / predict_trajectory.",
+        )
+        add_train_arguments(tr)
+        tr.set_defaults(func=cmd_train)
 
-    from station.lidar.command import add_import_parser
-    from station.lidar.map_command import add_map_parser
-
-    add_import_parser(sub)
-    add_map_parser(sub)
+    sub.lazy("import", "station.lidar.command", "add_import_parser")
+    sub.lazy("map", "station.lidar.map_command", "add_map_parser")
 
     from station.interop.command import add_export_parser
 
@@ -662,9 +786,12 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    args = build_parser(_command_of(argv)).parse_args(argv)
+    from shared.keys import KeyFileError
+    from shared.recordlog import LogFormatError
     from station.client import RobotError, RobotTimeout
+    from station.config import StationConfigError
 
-    args = build_parser().parse_args(argv)
     try:
         return int(args.func(args))
     except RobotError as e:

@@ -39,10 +39,12 @@ def test_sessions_and_drive_through_the_cli(robot_link: RobotLink) -> None:
     assert stopped["id"] == sid and stopped["state"] == "closed" and stopped["records"] >= 10
     listed = json.loads(robot_link.station("session", "list", "--json").stdout)
     assert [s["id"] for s in listed] == [sid]
-    info = json.loads(robot_link.station("session", "info", sid).stdout)
+    info = json.loads(robot_link.station("session", "info", sid, "--json").stdout)
     assert info["label"] == "cli test" and info["counts"]["records"] == stopped["records"]
     r = robot_link.station("session", "info", "no-such-session")
-    assert r.returncode == 1 and "not_found" in r.stderr and "Traceback" not in r.stderr
+    assert (
+        r.returncode == 2 and "no session on the robot" in r.stderr and "Traceback" not in r.stderr
+    )
 
 
 def test_estop_latches_over_the_link(module_link: RobotLink) -> None:

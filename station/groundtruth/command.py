@@ -41,15 +41,17 @@ def _progress(console: Console) -> Progress:
 
 def add_parser(sub: Any) -> None:
     g = sub.add_parser("groundtruth", help="ground truth from the overhead camera")
-    g.add_argument("session", nargs="?", type=Path, metavar="SESSION_DIR")
+    g.add_argument("session", nargs="?", type=Path, metavar="SESSION_DIR", help="a session folder")
     g.add_argument("--video", type=Path, help="a video file or a folder of images instead")
     g.add_argument("--survey", type=Path, help="arena survey (default: the session's own)")
     g.add_argument("--timestamps", type=Path, help="CSV of frame times (t_ns, t_s or t)")
     g.add_argument("--fps", type=float, default=0.0, help="frame rate of an image folder")
     g.add_argument("--camera", type=Path, help="camera intrinsics from station calibrate-camera")
     g.add_argument("-o", "--out", type=Path, help="output folder (session) or CSV file (video)")
-    g.add_argument("--max-gap", type=float, default=0.5, help="longest gap filled, s")
-    g.add_argument("--workers", type=int, default=2, help="processes for the per-frame work")
+    g.add_argument("--max-gap", type=float, default=0.5, help="longest gap filled, s (default 0.5)")
+    g.add_argument(
+        "--workers", type=int, default=2, help="processes for the per-frame work (default 2)"
+    )
     g.add_argument("--json", action="store_true", help="print the calibration report as JSON")
     g.set_defaults(func=cmd_groundtruth)
 

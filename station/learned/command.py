@@ -42,10 +42,22 @@ def add_train_arguments(p: argparse.ArgumentParser) -> None:
         "records' clock; once for all sessions (a relative path is looked up in each "
         "session folder first, e.g. groundtruth/groundtruth.csv) or once per session",
     )
-    p.add_argument("--epochs", type=int, default=_DEFAULTS["epochs"], metavar="N")
-    p.add_argument("--batch-size", type=int, default=_DEFAULTS["batch_size"], metavar="N")
-    p.add_argument("--lr", type=float, default=_DEFAULTS["lr"], help="Adam's initial rate")
-    p.add_argument("--seed", type=int, default=_DEFAULTS["seed"])
+    p.add_argument(
+        "--epochs", type=int, default=_DEFAULTS["epochs"], metavar="N", help="(default 60)"
+    )
+    p.add_argument(
+        "--batch-size",
+        type=int,
+        default=_DEFAULTS["batch_size"],
+        metavar="N",
+        help="(default 1024)",
+    )
+    p.add_argument(
+        "--lr", type=float, default=_DEFAULTS["lr"], help="Adam's initial rate (default 0.003)"
+    )
+    p.add_argument(
+        "--seed", type=int, default=_DEFAULTS["seed"], help="weights and batches (default 0)"
+    )
     p.add_argument(
         "--threads", type=int, default=_DEFAULTS["threads"], help="torch threads (default 2)"
     )

@@ -25,14 +25,16 @@ from station.lidar.scans import Scan2D, poses_at, session_scans
 
 def add_map_parser(sub: Any) -> None:
     p = sub.add_parser("map", help="occupancy-grid map (ROS map_server PGM + YAML, and PNG)")
-    p.add_argument("source", type=Path, metavar="SESSION_DIR|LOG")
+    p.add_argument(
+        "source", type=Path, metavar="SESSION_DIR|LOG", help="a session folder or a CARMEN log"
+    )
     p.add_argument(
         "--poses",
         default="",
         help="log | truth | FILE.tum | an odometry method "
         "(default: log for a CARMEN log, truth for a simulated session)",
     )
-    p.add_argument("--resolution", type=float, default=0.05, help="m per cell")
+    p.add_argument("--resolution", type=float, default=0.05, help="m per cell (default 0.05)")
     p.add_argument("-o", "--out", type=Path, required=True, help="output folder")
     p.set_defaults(func=cmd_map)
 

@@ -51,7 +51,7 @@ class Method(Generic[P]):
 
 _OPTICAL_SIGN = (
     "optical counts have no direction: each track's sign is its drive set-point's "
-    "(a zero set-point keeps the previous sign), lagged by sign_lag_s as the motor is"
+    "(a zero set-point keeps the previous sign), lagged by sign_lag_s, the motors' response time"
 )
 
 METHODS: dict[str, Method[Any]] = {
@@ -111,7 +111,7 @@ METHODS: dict[str, Method[Any]] = {
         ),
         Method(
             "generalized",
-            "generalized odometry (seed 002): speed from the ICP poses, heading from the "
+            "generalized odometry (as in 'A Generalized Odometry for ... SLAM'): speed from the ICP poses, heading from the "
             "bias-corrected gyro, integrated at the IMU rate; no encoders",
             GeneralizedParams,
             generalized,

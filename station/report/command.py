@@ -9,16 +9,19 @@ from typing import Any
 
 from rich.console import Console
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
+from rich.table import Table
 
 from station.odometry.methods import METHODS, get_method
-from station.report.collect import fit_calibration, process_session
+from station.report.collect import fit_calibration, process_session, summary_row
 from station.report.html import write_report, write_results
 
 
 def add_parser(sub: Any) -> None:
     p = sub.add_parser("process", help="ground truth, every odometry method, evaluation, report")
-    p.add_argument("sessions", nargs="+", type=Path, metavar="SESSION_DIR")
-    p.add_argument("-o", "--out", type=Path, default=Path("report"), help="output folder")
+    p.add_argument("sessions", nargs="+", type=Path, metavar="SESSION_DIR", help="session folders")
+    p.add_argument(
+        "-o", "--out", type=Path, default=Path("report"), help="output folder (default ./report)"
+    )
     p.add_argument("--camera", type=Path, help="camera intrinsics (station calibrate-camera)")
     p.add_argument(
         "--calibration-session",
@@ -98,12 +101,31 @@ def cmd_process(args: argparse.Namespace) -> int:
     for r in results:
         for w in r.warnings:
             print(f"station: {r.session_id}: warning: {w}", file=sys.stderr)
-        best = min(r.methods, key=lambda m: m.se2.ate.rmse, default=None)
-        if best is not None:
-            console.print(
-                f"{r.session_id}: best {best.name}, ATE {best.se2.ate.rmse * 100:.1f} cm "
-                f"({len(r.methods)} methods)",
-                highlight=False,
-            )
+        if r.methods:
+            Console().print(results_table(r))
     print(f"report: {report}")
     return 0
+
+
+def results_table(r: Any) -> Table:
+    """The session's methods, best first (by ATE after the rigid fit), as the report ranks them."""
+    t = Table(title=f"{r.session_id} ({r.label or 'no label'}): against {r.gt_source}")
+    t.add_column("method")
+    for col in ("ATE cm", "mean error cm", "drift %", "heading RMSE °", "RPE cm / 0.5 m"):
+        t.add_column(col, justify="right")
+    ranked = sorted(r.methods, key=lambda m: m.se2.ate.rmse)
+    for k, m in enumerate(ranked):
+        row = summary_row(m)
+        rpe = row["rpe_translation_rmse_m"]
+        t.add_row(
+            m.name + (" (best)" if k == 0 else ""),
+            f"{row['ate_rmse_m'] * 100:.2f}",
+            f"{row['mean_position_error_m'] * 100:.2f}",
+            f"{row['final_drift_percent']:.2f}",
+            f"{row['heading_rmse_deg']:.2f}",
+            "-" if rpe is None else f"{rpe * 100:.2f}",
+            style="bold green" if k == 0 else None,
+        )
+    for name in r.skipped:  # the report says why
+        t.add_row(f"{name} (skipped)", "-", "-", "-", "-", "-", style="dim")
+    return t

@@ -1,0 +1,30 @@
+"""Session ids as people type them: the whole id, a unique prefix of it, or a label."""
+
+from __future__ import annotations
+
+from typing import Any
+
+
+def resolve_session(rows: list[dict[str, Any]], text: str) -> str:
+    """The one session ``text`` names in ``rows`` (session_list's); ValueError otherwise.
+
+    An exact id wins, then a unique id prefix, then a unique label.
+    """
+    ids = [r["id"] for r in rows]
+    if text in ids:
+        return text
+    by_prefix = [i for i in ids if i.startswith(text)]
+    by_label = [r["id"] for r in rows if r.get("label") == text]
+    for found in (by_prefix, by_label):
+        if len(found) == 1:
+            return found[0]
+        if len(found) > 1:
+            raise ValueError(
+                f"{text!r} names {len(found)} sessions ({', '.join(found[:5])}"
+                f"{', ...' if len(found) > 5 else ''}): give more of the id"
+            )
+    raise ValueError(f"no session on the robot has the id, id prefix or label {text!r}")
+
+
+def resolve_all(rows: list[dict[str, Any]], texts: list[str]) -> list[str]:
+    return [resolve_session(rows, t) for t in texts]
