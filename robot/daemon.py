@@ -28,6 +28,7 @@ from robot.config import Config, config_to_dict
 from robot.devices.base import Frame
 from robot.drive_source import DriveSource
 from robot.live_pose import LivePose
+from robot.preview import Preview, PreviewSource
 from robot.recorder import (
     RecorderLimits,
     SessionError,
@@ -94,11 +95,18 @@ class Daemon:
         if rig.camera is not None and cfg.devices.camera.live_pose:
             self.live_pose = LivePose(rig.survey)
         self._pose = ThreadPoolExecutor(max_workers=1, thread_name_prefix="pose")
+        self._preview: PreviewSource | None = None
+        if rig.camera is not None:
+            self._preview = PreviewSource(rig.camera.latest, self.clock.now_ns)
 
     def _feed_pose(self, frame: Frame) -> None:
         """Hand a frame to the live pose without waiting (a busy pose thread skips it)."""
         if self.live_pose is not None:
             self._pose.submit(self.live_pose.feed, frame)
+
+    def preview(self, max_width: int) -> Preview | None:
+        """A small picture of the camera's newest frame (blocking: call it off the loop)."""
+        return self._preview.get(max_width) if self._preview is not None else None
 
     @property
     def recording(self) -> bool:

@@ -36,6 +36,7 @@ from shared.protocol import (
     TELEMETRY_TOPIC,
     ArchiveInfo,
     ErrorCode,
+    Preview,
     ProtocolError,
     Request,
     decode_request,
@@ -78,6 +79,8 @@ class ControlServer:
         self.insecure = insecure
         self.ctx = zmq.asyncio.Context()
         self._files = ThreadPoolExecutor(max_workers=1, thread_name_prefix="archive")
+        # its own thread: a preview must never wait behind a pull or hold up the sampler
+        self._previews = ThreadPoolExecutor(max_workers=1, thread_name_prefix="preview")
         self._layouts: dict[str, archive.ArchiveLayout] = {}
         self._tasks: set[asyncio.Task[None]] = set()
         self.handlers: dict[str, Callable[[Any], Awaitable[Any]]] = {
@@ -94,6 +97,7 @@ class ControlServer:
             "config": self._config,
             "pull_open": self._pull_open,
             "pull_chunk": self._pull_chunk,
+            "preview": self._preview,
         }
         self._telemetry_seq = 0
 
@@ -172,6 +176,7 @@ class ControlServer:
             if auth is not None:
                 auth.stop()
             self._files.shutdown(wait=False, cancel_futures=True)
+            self._previews.shutdown(wait=False, cancel_futures=True)
             self.ctx.term()
 
     async def _telemetry_loop(self, pub: zmq.asyncio.Socket) -> None:
@@ -286,6 +291,13 @@ class ControlServer:
 
     async def _config(self, _args: Any) -> Any:
         return config_to_dict(self.daemon.cfg)
+
+    async def _preview(self, args: Any) -> Any:
+        loop = asyncio.get_running_loop()
+        pic = await loop.run_in_executor(self._previews, self.daemon.preview, args.max_width)
+        if pic is None:
+            raise ProtocolError(ErrorCode.NO_FRAME, "no camera frame to preview")
+        return Preview(pic.jpeg, pic.t_ns, pic.seq, pic.width, pic.height)
 
     def _recording_id(self) -> str | None:
         rec = self.daemon.recorder

@@ -52,6 +52,10 @@ class SessionIdArgs(_Args):
     id: SessionId
 
 
+class PreviewArgs(_Args):
+    max_width: Annotated[int, msgspec.Meta(ge=16, le=4096)] = 480  # px
+
+
 class PullChunkArgs(_Args):
     id: SessionId
     offset: Annotated[int, msgspec.Meta(ge=0)]
@@ -73,6 +77,8 @@ OPS: dict[str, type[_Args]] = {
     "config": NoArgs,  # -> the robot's config in effect (a map)
     "pull_open": SessionIdArgs,  # -> ArchiveInfo (computing the digest may take a while)
     "pull_chunk": PullChunkArgs,  # -> {"offset", "length"} + a second frame of raw bytes
+    # the camera's newest frame, downscaled (new pictures at most 5 a second) -> Preview
+    "preview": PreviewArgs,
 }
 
 
@@ -87,6 +93,7 @@ class ErrorCode:
     CONFLICT = "conflict"  # e.g. already recording, session still recording
     ESTOPPED = "estopped"
     DISK_FULL = "disk_full"
+    NO_FRAME = "no_frame"  # no camera, or no frame from it yet
     INTERNAL = "internal"
 
 
@@ -125,6 +132,14 @@ class ArchiveInfo(msgspec.Struct):
     size: int
     sha256: str
     name: str  # suggested file name, "<id>.tar"
+
+
+class Preview(msgspec.Struct):
+    jpeg: bytes  # a JPEG at most max_width pixels wide
+    t_ns: int  # the frame's capture time (the robot's monotonic clock)
+    seq: int  # the frame's sequence number
+    width: int
+    height: int
 
 
 class DriveTelemetry(msgspec.Struct):
