@@ -110,6 +110,8 @@ class Sampler:
         self._enc = _Stream(n_channels)
         self._imu = _Stream(6)
         self._scans: list[LidarScan] = []
+        #: the newest revolution, whether recording or not (the `scan` op shows it)
+        self.latest_scan: LidarScan | None = None
         #: samples seen per stream since start, for the achieved rates in telemetry
         self.sample_counts = {"encoders": 0, "imu": 0, "lidar": 0}
         self.devices: list[Device] = [d for d in (encoders, imu, camera, lidar) if d is not None]
@@ -127,14 +129,13 @@ class Sampler:
         if self.lidar is not None:
             for s in self.lidar.read():
                 self.sample_counts["lidar"] += 1
-                self._scans.append(
-                    LidarScan(
-                        t_start_ns=s.t_start_ns,
-                        t_end_ns=s.t_end_ns,
-                        angles=pack_f4(s.angles),
-                        ranges=pack_f4(s.ranges),
-                    )
+                self.latest_scan = LidarScan(
+                    t_start_ns=s.t_start_ns,
+                    t_end_ns=s.t_end_ns,
+                    angles=pack_f4(s.angles),
+                    ranges=pack_f4(s.ranges),
                 )
+                self._scans.append(self.latest_scan)
 
     def discard_until(self, t_ns: int) -> None:
         """Forget samples up to t_ns (before a session's first record)."""

@@ -98,6 +98,7 @@ class ControlServer:
             "pull_open": self._pull_open,
             "pull_chunk": self._pull_chunk,
             "preview": self._preview,
+            "scan": self._scan,
         }
         self._telemetry_seq = 0
 
@@ -298,6 +299,12 @@ class ControlServer:
         if pic is None:
             raise ProtocolError(ErrorCode.NO_FRAME, "no camera frame to preview")
         return Preview(pic.jpeg, pic.t_ns, pic.seq, pic.width, pic.height)
+
+    async def _scan(self, _args: Any) -> Any:
+        scan = self.daemon.sampler.latest_scan
+        if scan is None:
+            raise ProtocolError(ErrorCode.NO_SCAN, "no LiDAR revolution yet")
+        return scan
 
     def _recording_id(self) -> str | None:
         rec = self.daemon.recorder

@@ -79,6 +79,8 @@ OPS: dict[str, type[_Args]] = {
     "pull_chunk": PullChunkArgs,  # -> {"offset", "length"} + a second frame of raw bytes
     # the camera's newest frame, downscaled (new pictures at most 5 a second) -> Preview
     "preview": PreviewArgs,
+    # the LiDAR's newest whole revolution -> shared.records.LidarScan (a map)
+    "scan": NoArgs,
 }
 
 
@@ -94,6 +96,7 @@ class ErrorCode:
     ESTOPPED = "estopped"
     DISK_FULL = "disk_full"
     NO_FRAME = "no_frame"  # no camera, or no frame from it yet
+    NO_SCAN = "no_scan"  # no LiDAR, or no revolution from it yet
     INTERNAL = "internal"
 
 

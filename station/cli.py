@@ -526,6 +526,7 @@ _LAZY_HELP = {
     "train": "train the paper's odometry networks (PyTorch) on sessions with ground truth",
     "import": "read external data sets (CARMEN LiDAR logs, ROS bags)",
     "map": "occupancy-grid map from LiDAR scans and poses (map_server PGM + YAML, PNG)",
+    "bridge": "a Foxglove WebSocket server: the robot's telemetry live, Teleop drives it",
 }
 
 
@@ -778,6 +779,11 @@ def build_parser(only: str | None = None) -> argparse.ArgumentParser:
 
     sub.lazy("import", "station.lidar.command", "add_import_parser")
     sub.lazy("map", "station.lidar.map_command", "add_map_parser")
+
+    if sub.wants("bridge"):
+        from station.bridge.command import add_bridge_parser
+
+        add_bridge_parser(sub, add_link_args)
 
     from station.interop.command import add_export_parser
 

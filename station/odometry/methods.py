@@ -111,8 +111,8 @@ METHODS: dict[str, Method[Any]] = {
         ),
         Method(
             "generalized",
-            "generalized odometry (as in 'A Generalized Odometry for ... SLAM'): speed from the ICP poses, heading from the "
-            "bias-corrected gyro, integrated at the IMU rate; no encoders",
+            "generalized odometry (the Generalized Odometry paper): speed from the ICP poses, "
+            "heading from the bias-corrected gyro, integrated at the IMU rate; no encoders",
             GeneralizedParams,
             generalized,
         ),

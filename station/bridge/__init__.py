@@ -1,0 +1,1 @@
+"""``station bridge``: the robot live in Foxglove (a Foxglove WebSocket server, foxglove-sdk)."""

@@ -1,0 +1,142 @@
+"""station bridge: a client speaking the Foxglove WebSocket protocol (websockets, here).
+
+It lists the channels, decodes a pose and a scan, drives the simulated robot
+with Twist messages as Foxglove's Teleop panel does, and the robot stops
+soon after the client goes away.
+"""
+
+from __future__ import annotations
+
+import json
+import struct
+import subprocess
+import sys
+import time
+from typing import Any
+
+from websockets.sync.client import ClientConnection, connect
+
+from station.bridge.command import LAYOUT
+from station.bridge.server import TOPICS
+from station.interop import messages as m
+from tests.conftest import RobotLink, StallProbe, terminate
+
+SUBPROTOCOLS = ["foxglove.sdk.v1", "foxglove.websocket.v1"]
+
+
+def _start_bridge(link: RobotLink) -> tuple[subprocess.Popen[str], int]:
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "station.cli", "bridge", "--port", "0"],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        env=link.env,
+    )
+    assert proc.stdout is not None
+    line = proc.stdout.readline()
+    assert "ws://127.0.0.1:" in line, proc.stderr.read() if proc.stderr else line
+    return proc, int(line.split("ws://127.0.0.1:")[1].split()[0])
+
+
+def _json_until(ws: ClientConnection, op: str) -> dict[str, Any]:
+    while True:
+        msg = ws.recv(timeout=10)
+        if isinstance(msg, str) and json.loads(msg).get("op") == op:
+            return dict(json.loads(msg))
+
+
+def _first_message(ws: ClientConnection, sub_id: int, timeout: float = 15.0) -> bytes:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        msg = ws.recv(timeout=timeout)
+        if isinstance(msg, bytes) and msg[0] == 0x01:
+            sid, _t = struct.unpack_from("<IQ", msg, 1)
+            if sid == sub_id:
+                return msg[13:]
+    raise AssertionError(f"no message on subscription {sub_id}")
+
+
+def _robot_drive(link: RobotLink) -> Any:
+    with link.client() as c:  # type: ignore[attr-defined]
+        return c.call("status")["drive"]
+
+
+def test_bridge_relays_telemetry_and_teleop_drives_and_stops(robot_link: RobotLink) -> None:
+    layout = json.loads(LAYOUT.read_text())
+    assert "Teleop!odomlab" in layout["configById"]
+    bridge, port = _start_bridge(robot_link)
+    try:
+        with connect(f"ws://127.0.0.1:{port}", subprotocols=SUBPROTOCOLS) as ws:  # type: ignore[arg-type]
+            info = _json_until(ws, "serverInfo")
+            assert "clientPublish" in info["capabilities"]
+            channels = {c["topic"]: c for c in _json_until(ws, "advertise")["channels"]}
+            assert set(channels) == set(TOPICS)
+            for topic, c in channels.items():
+                assert c["schemaName"] == TOPICS[topic] and c["encoding"] == "cdr"
+            subs = {"/groundtruth/odom": 1, "/scan": 2, "/cmd_vel_limited": 3}
+            ws.send(
+                json.dumps(
+                    {
+                        "op": "subscribe",
+                        "subscriptions": [
+                            {"id": i, "channelId": channels[t]["id"]} for t, i in subs.items()
+                        ],
+                    }
+                )
+            )
+            odom = m.deserialize(_first_message(ws, 1), "nav_msgs/msg/Odometry")
+            assert odom.header.frame_id == "map" and odom.child_frame_id == "base_link"
+            start = (odom.pose.pose.position.x, odom.pose.pose.position.y)
+            assert 0 < start[0] < 3 and 0 < start[1] < 1.5  # in the simulated arena
+            scan = m.deserialize(_first_message(ws, 2), "sensor_msgs/msg/LaserScan")
+            assert len(scan.ranges) == 360 and scan.time_increment > 0
+            assert 0.15 < float(min(r for r in scan.ranges if r < 1e9)) < 8.0  # a wall
+
+            # Foxglove's Teleop panel: a client channel of geometry_msgs/msg/Twist in JSON
+            ws.send(
+                json.dumps(
+                    {
+                        "op": "advertise",
+                        "channels": [
+                            {
+                                "id": 7,
+                                "topic": "/teleop/cmd_vel",
+                                "encoding": "json",
+                                "schemaName": "geometry_msgs/msg/Twist",
+                            }
+                        ],
+                    }
+                )
+            )
+            twist = json.dumps(
+                {"linear": {"x": 0.2, "y": 0, "z": 0}, "angular": {"x": 0, "y": 0, "z": 0.5}}
+            )
+            moving = False
+            for _ in range(40):  # 10 Hz for up to 4 s, as the panel publishes
+                ws.send(b"\x01" + struct.pack("<I", 7) + twist.encode())
+                time.sleep(0.1)
+                d = _robot_drive(robot_link)
+                if d["linear"] > 0.15 and d["angular"] > 0.3:
+                    moving = True
+                    break
+            assert moving, d
+            for _ in range(5):
+                ws.send(b"\x01" + struct.pack("<I", 7) + twist.encode())
+                time.sleep(0.1)
+            with StallProbe() as probe:
+                ws.close()  # the client goes away: no unadvertise, no more Twists
+                left = time.monotonic()
+                while True:
+                    d = _robot_drive(robot_link)
+                    if d["left"] == 0.0 and d["right"] == 0.0:
+                        stopped = time.monotonic() - left
+                        break
+                    assert time.monotonic() - left < 5, d
+                    time.sleep(0.02)
+            assert stopped < 0.5 + probe.max_late_s, (stopped, probe.max_late_s)
+        # the robot moved under the Twist: its live pose left where it started
+        with robot_link.client() as c:  # type: ignore[attr-defined]
+            pose = c.call("status")["pose"]
+        assert abs(pose["x"] - start[0]) + abs(pose["y"] - start[1]) > 0.05
+    finally:
+        assert terminate(bridge) == 0
