@@ -54,9 +54,9 @@ def test_process_two_sessions_builds_the_report(tmp_path: Path) -> None:
     assert "Calibrated kinematics fitted on" in results["notes"][0]
     html = (out / "report.html").read_text()
     images = re.findall(r'src="data:image/png;base64,([^"]+)"', html)
-    # bars, all methods, error over, one per method; the session has LiDAR scans: a map
-    # from the ground truth and one per method
-    plots = 3 + len(METHODS)
+    # bars, the best few, error over, pose over time, RPE, one per method; the session has
+    # LiDAR scans: a map from the ground truth and one per method
+    plots = 5 + len(METHODS)
     assert len(images) == plots + 1 + len(session["maps"]["methods"])
     for k, data in enumerate(images):
         img = cv2.imdecode(np.frombuffer(base64.b64decode(data), np.uint8), cv2.IMREAD_COLOR)
@@ -65,8 +65,9 @@ def test_process_two_sessions_builds_the_report(tmp_path: Path) -> None:
             # something was drawn in colour (plot lines, bars), not just black axes on white
             saturation = cv2.cvtColor(img, cv2.COLOR_BGR2HSV)[:, :, 1]
             assert (saturation > 80).mean() > 0.001
+    best = min(session["methods"], key=lambda k: session["methods"][k]["ate_rmse_m"])
     for name in METHODS:
-        assert f"<td>{name}</td>" in html
+        assert f"<td>{name}{' <b>(best ATE)</b>' if name == best else ''}</td>" in html
 
 
 def test_process_draws_and_scores_maps_of_a_session_with_lidar(tmp_path: Path) -> None:
@@ -119,6 +120,9 @@ def test_process_draws_and_scores_maps_of_a_session_with_lidar(tmp_path: Path) -
         assert f'alt="map: {name}"' in html
     ref = cv2.imread(str(out / maps["reference"]["png"]), cv2.IMREAD_COLOR)
     assert ref is not None and ref.shape[1] >= 600
+    # one extent for every map: the pictures are the same size, side by side
+    shapes = {cv2.imread(str(out / m["png"])).shape for m in maps["methods"].values()}
+    assert shapes == {ref.shape}
     assert (ref.max(axis=2) < 40).mean() > 0.005  # black walls
     hsv = cv2.cvtColor(ref, cv2.COLOR_BGR2HSV)
     assert ((hsv[:, :, 1] > 120) & (hsv[:, :, 2] > 120)).mean() > 0.0005  # the red path

@@ -441,6 +441,21 @@ def save_png(
         if len(t):
             ax.plot(t[:, 0], t[:, 1], "-", color="tab:red", linewidth=0.8)
             ax.plot(t[0, 0], t[0, 1], "o", color="tab:green", markersize=4)
+    from matplotlib.patches import Patch
+
+    handles: list[object] = [
+        Patch(facecolor="black", label="occupied"),
+        Patch(facecolor="white", edgecolor="0.5", label="free"),
+        Patch(facecolor=str(1 - 0.5), edgecolor="0.5", label="unknown"),
+    ]
+    if trajectory_xy is not None and len(np.asarray(trajectory_xy).reshape(-1, 2)):
+        from matplotlib.lines import Line2D
+
+        handles += [
+            Line2D([], [], color="tab:red", lw=1.2, label="path"),
+            Line2D([], [], color="tab:green", marker="o", lw=0, label="start"),
+        ]
+    ax.legend(handles=handles, fontsize=7, loc="upper right", framealpha=0.85)
     ax.set_xlabel("x [m]")
     ax.set_ylabel("y [m]")
     ax.set_aspect("equal")

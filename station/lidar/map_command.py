@@ -35,6 +35,15 @@ def add_map_parser(sub: Any) -> None:
         "(default: log for a CARMEN log, truth for a simulated session)",
     )
     p.add_argument("--resolution", type=float, default=0.05, help="m per cell (default 0.05)")
+    p.add_argument(
+        "--no-return-range",
+        type=float,
+        default=0.0,
+        metavar="M",
+        help="how far a beam without a return clears free space (default 0: not at all; a "
+        "missing return is as often a dropout or glass as open space, and clearing it to the "
+        "sensor's maximum range fills the map with a speckled fan)",
+    )
     p.add_argument("-o", "--out", type=Path, required=True, help="output folder")
     p.set_defaults(func=cmd_map)
 
@@ -112,7 +121,12 @@ def cmd_map(args: argparse.Namespace) -> int:
         raise ValueError(f"{src}: no scan has a pose from {label}")
     kept = [scans[i] for i in keep]
     pose_list = [tuple(float(v) for v in poses[i]) for i in keep]
-    grid = OccupancyGrid.from_scans(kept, pose_list, resolution=args.resolution)  # type: ignore[arg-type]
+    grid = OccupancyGrid.from_scans(
+        kept,
+        pose_list,  # type: ignore[arg-type]
+        resolution=args.resolution,
+        no_return_range=args.no_return_range,
+    )
     args.out.mkdir(parents=True, exist_ok=True)
     pgm, yaml = save_map_server(grid, args.out, "map")
     png = args.out / "map.png"

@@ -28,12 +28,15 @@ def _fmt(v: Any, scale: float = 1.0, digits: int = 3) -> str:
 
 def _table(s: SessionResult) -> str:
     rows = []
+    best = min(s.methods, key=lambda m: m.se2.ate.rmse, default=None)
     for r in s.methods:
         row = summary_row(r)
+        mark = " <b>(best ATE)</b>" if r is best else ""
         rows.append(
-            "<tr><td>{}</td><td>{}</td><td>{}</td><td>{}</td><td>{}</td><td>{}</td><td>{}</td>"
+            "<tr><td>{}{}</td><td>{}</td><td>{}</td><td>{}</td><td>{}</td><td>{}</td><td>{}</td>"
             "<td>{}</td><td>{}</td></tr>".format(
                 html.escape(r.name),
+                mark,
                 _fmt(row["mean_position_error_m"], 100, 2),
                 _fmt(row["ate_rmse_m"], 100, 2),
                 _fmt(row["ate_median_m"], 100, 2),
@@ -156,6 +159,8 @@ def write_report(sessions: list[SessionResult], out: Path, extra: dict[str, Any]
         parts.append(_img(plots.error_bars_figure(s), "mean position error per method"))
         parts.append(_img(plots.all_methods_figure(s), "all methods"))
         parts.append(_img(plots.error_over_figure(s), "error over time and distance"))
+        parts.append(_img(plots.pose_over_time_figure(s), "x, y, heading and heading error"))
+        parts.append(_img(plots.rpe_figure(s), "relative pose error distributions"))
         parts.append("<div class=grid>")
         for k, r in enumerate(s.methods):
             parts.append(

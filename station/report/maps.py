@@ -195,7 +195,16 @@ def session_maps(
 
     ref_scans = deskew_along(used, reference)
     ref_box = OccupancyGrid.extent_for(ref_scans, _as_poses(ref_poses), MARGIN_M)
-    ref_grid = _grid(ref_scans, ref_poses, ref_box)
+    # one extent for every map (the reference's, grown over each method's walls, capped),
+    # so the pictures compare side by side
+    own_scans = [deskew_along(used, traj) for _, traj in sources]  # each beam at its pose
+    box, clipped_by = ref_box, []
+    for scans_k, poses in zip(own_scans, all_poses, strict=True):
+        own = OccupancyGrid.extent_for(scans_k, _as_poses(poses[idx]), MARGIN_M)
+        box, _ = _grow(box, own, RESOLUTION_M)
+        clipped_by.append(_grow(ref_box, own, RESOLUTION_M)[1])
+    box, _ = _grow(ref_box, box, RESOLUTION_M)  # (the cap holds for the union too)
+    ref_grid = _grid(ref_scans, ref_poses, box)
     ref_png = save_png(
         ref_grid,
         out / "reference.png",
@@ -207,12 +216,11 @@ def session_maps(
         "reference", 1.0, 1.0, int(ref_grid.occupied().sum()), ref_png, clipped=False
     )
     scores = []
-    for (name, traj), poses in zip(sources, all_poses, strict=True):
+    for (name, _traj), poses, scans_k, clipped in zip(
+        sources, all_poses, own_scans, clipped_by, strict=True
+    ):
         p = poses[idx]
-        own_scans = deskew_along(used, traj)  # each beam from its own time's pose
-        own = OccupancyGrid.extent_for(own_scans, _as_poses(p), MARGIN_M)
-        box, clipped = _grow(ref_box, own, RESOLUTION_M)
-        grid = _grid(own_scans, p, box)
+        grid = _grid(scans_k, p, box)
         a, b = (_share(v) for v in map_agreement(grid, ref_grid, TOLERANCE_CELLS))
         png = save_png(
             grid,
