@@ -398,3 +398,72 @@ def test_import_refuses_what_it_cannot_use(native: dict[str, Path], tmp_path: Pa
     )
     assert p.returncode == 2 and "--imu-topic /scan: is sensor_msgs/msg/LaserScan" in p.stderr
     assert not list(tmp_path.glob("*s*partial"))
+
+
+def test_a_ros1_bag_with_raw_images_unstamped_twists_and_wheel_angles(tmp_path: Path) -> None:
+    """ROS 1 (rosbags): mono8 frames, Twist at its log time, JointState in radians scaled."""
+    from rosbags.rosbag1 import Writer as Writer1
+    from rosbags.typesys import Stores, get_typestore
+
+    ts = get_typestore(Stores.ROS1_NOETIC)
+    T = ts.types
+
+    def hdr(t: int) -> object:
+        return T["std_msgs/msg/Header"](
+            seq=0, stamp=T["builtin_interfaces/msg/Time"](sec=t // 10**9, nanosec=t % 10**9),
+            frame_id="",
+        )  # fmt: skip
+
+    bag = tmp_path / "old.bag"
+    t0 = 1_700_000_000 * 10**9  # stamps since 1970, as a ROS 1 robot writes them
+    vec = T["geometry_msgs/msg/Vector3"]
+    with Writer1(bag) as w:
+        cam = w.add_connection("/cam", "sensor_msgs/msg/Image", typestore=ts)
+        imu = w.add_connection("/imu", "sensor_msgs/msg/Imu", typestore=ts)
+        joints = w.add_connection("/joints", "sensor_msgs/msg/JointState", typestore=ts)
+        cmd = w.add_connection("/cmd_vel", "geometry_msgs/msg/Twist", typestore=ts)
+        for k in range(30):  # 300 Hz of IMU and wheels over 0.1 s, a frame every 33 ms
+            t = t0 + k * 3_333_333
+            q = T["geometry_msgs/msg/Quaternion"](x=0.0, y=0.0, z=0.0, w=1.0)
+            m9 = np.zeros(9)
+            msg = T["sensor_msgs/msg/Imu"](
+                header=hdr(t), orientation=q, orientation_covariance=m9,
+                angular_velocity=vec(x=0.0, y=0.0, z=0.01 * k), angular_velocity_covariance=m9,
+                linear_acceleration=vec(x=0.0, y=0.0, z=9.81), linear_acceleration_covariance=m9,
+            )  # fmt: skip
+            w.write(imu, t, ts.serialize_ros1(msg, msg.__msgtype__))
+            js = T["sensor_msgs/msg/JointState"](
+                header=hdr(t), name=["wheel_l", "wheel_r"], position=np.array([0.1 * k, 0.2 * k]),
+                velocity=np.zeros(0), effort=np.zeros(0),
+            )  # fmt: skip
+            w.write(joints, t, ts.serialize_ros1(js, js.__msgtype__))
+            if k % 10 == 5:
+                img = T["sensor_msgs/msg/Image"](
+                    header=hdr(t), height=4, width=6, encoding="mono8", is_bigendian=0, step=6,
+                    data=np.full(24, 10 * k, np.uint8),
+                )  # fmt: skip
+                w.write(cam, t, ts.serialize_ros1(img, img.__msgtype__))
+            if k == 2:
+                tw = T["geometry_msgs/msg/Twist"](
+                    linear=vec(x=0.3, y=0.0, z=0.0), angular=vec(x=0.0, y=0.0, z=1.0)
+                )
+                w.write(cmd, t, ts.serialize_ros1(tw, tw.__msgtype__))
+    survey = Path(__file__).parents[1] / "shared/data/arena_sim.toml"
+    out = tmp_path / "from-ros1"
+    p = station(
+        "import", "rosbag", str(out), str(bag), "--survey", str(survey), "--joint-scale", "10"
+    )
+    assert p.returncode == 0, p.stderr
+    records = SessionReader(out).records()
+    assert len(records) == 3 and SessionReader(out).manifest.encoder_channels == [
+        "rotary_left", "rotary_right",
+    ]  # fmt: skip
+    assert [r.t_ns for r in records] == [10**9 + k * 3_333_333 for k in (5, 15, 25)]
+    img = cv2.imdecode(np.frombuffer(records[1].camera.data, np.uint8), cv2.IMREAD_UNCHANGED)  # type: ignore[union-attr]
+    assert records[1].camera.encoding == "png" and img.shape == (4, 6) and (img == 150).all()  # type: ignore[union-attr]
+    t, counts = records[1].raw_encoders.as_arrays()  # type: ignore[union-attr]
+    assert len(t) == 10 and counts[-1].tolist() == [15, 30]  # k = 15: 1.5 rad x 10 and 3.0 x 10
+    assert records[0].drive is not None and records[0].drive.linear == 0.3
+    assert records[0].drive.left == pytest.approx(0.3 - 0.18) and records[
+        0
+    ].drive.right == pytest.approx(0.3 + 0.18)
