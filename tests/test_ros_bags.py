@@ -186,6 +186,13 @@ def test_bag_reads_back_with_rosbags_and_mcap(native: dict[str, Path]) -> None:
     }
     assert listed == expected
     assert info["storage_identifier"] == "mcap"
+    qos = {
+        t["topic_metadata"]["name"]: t["topic_metadata"]["offered_qos_profiles"]
+        for t in info["topics_with_message_count"]
+    }
+    for latched in ("/tf_static", "/map"):  # a late subscriber to a replay still gets them
+        assert [q["durability"] for q in qos[latched]] == ["transient_local"], latched
+    assert qos["/imu/data_raw"] == []
     assert info["relative_file_paths"] == [mcap_file.name]
 
 

@@ -37,6 +37,14 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from rosbags.interfaces import (
+    Qos,
+    QosDurability,
+    QosHistory,
+    QosLiveliness,
+    QosReliability,
+    QosTime,
+)
 from rosbags.rosbag2 import StoragePlugin, Writer
 
 from shared.session import Manifest, SessionReader
@@ -46,6 +54,20 @@ from station.interop.results import ProcessResults
 from station.interop.timebase import Timebase
 
 Progress = Callable[[int], None]
+
+#: what tf2's static broadcaster and map_server offer: a subscriber joining a replay late
+#: (rviz, a node started after ``ros2 bag play``) still gets the mounts and the maps
+LATCHED = Qos(
+    history=QosHistory.KEEP_LAST,
+    depth=1,
+    reliability=QosReliability.RELIABLE,
+    durability=QosDurability.TRANSIENT_LOCAL,
+    deadline=QosTime(sec=0, nsec=0),
+    lifespan=QosTime(sec=0, nsec=0),
+    liveliness=QosLiveliness.AUTOMATIC,
+    liveliness_lease_duration=QosTime(sec=0, nsec=0),
+    avoid_ros_namespace_conventions=False,
+)
 
 #: an RPLIDAR A1/A2's range (m) where the session's config does not say (a real robot)
 RPLIDAR_RANGE = (0.15, 12.0)
@@ -76,7 +98,10 @@ class _Bag:
     def write(self, topic: str, t_ns: int, msg: Any) -> None:
         conn = self.connections.get(topic)
         if conn is None:
-            conn = self.writer.add_connection(topic, msg.__msgtype__, typestore=m.typestore())
+            qos = [LATCHED] if topic == "/tf_static" or topic.startswith("/map") else []
+            conn = self.writer.add_connection(
+                topic, msg.__msgtype__, typestore=m.typestore(), offered_qos_profiles=qos
+            )
             self.connections[topic] = conn
         self.writer.write(conn, t_ns, m.serialize(msg))
         self.counts[topic] += 1
