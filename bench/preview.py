@@ -23,6 +23,7 @@ from rich.table import Table
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
+from station.client import RobotError  # noqa: E402
 from tests.conftest import RobotLink  # noqa: E402 (the repository's own helpers)
 
 
@@ -40,7 +41,10 @@ def run(seconds: float, preview_hz: float) -> dict[str, float]:
                     with link.client() as p:  # type: ignore[attr-defined]
                         while not stop.wait(1 / preview_hz):
                             t = time.perf_counter()
-                            pic = p.call("preview", max_width=640)
+                            try:
+                                pic = p.call("preview", max_width=640)
+                            except RobotError:  # no frame yet (the session's first)
+                                continue
                             latencies.append(time.perf_counter() - t)
                             new.add(pic["seq"])
 

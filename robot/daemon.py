@@ -96,11 +96,16 @@ class Daemon:
             self.live_pose = LivePose(rig.survey)
         self._pose = ThreadPoolExecutor(max_workers=1, thread_name_prefix="pose")
         self._preview: PreviewSource | None = None
+        # the preview shows the newest frame the daemon itself took (sampler or monitor),
+        # never asking the camera: the simulated camera renders on demand under its lock,
+        # and a preview that rendered frames of its own made every recorded tick late
+        self._last_frame: Frame | None = None
         if rig.camera is not None:
-            self._preview = PreviewSource(rig.camera.latest, self.clock.now_ns)
+            self._preview = PreviewSource(lambda: self._last_frame, self.clock.now_ns)
 
     def _feed_pose(self, frame: Frame) -> None:
         """Hand a frame to the live pose without waiting (a busy pose thread skips it)."""
+        self._last_frame = frame
         if self.live_pose is not None:
             self._pose.submit(self.live_pose.feed, frame)
 
