@@ -104,7 +104,8 @@ class Daemon:
             self._preview = PreviewSource(lambda: self._last_frame, self.clock.now_ns)
 
     def _feed_pose(self, frame: Frame) -> None:
-        """Hand a frame to the live pose without waiting (a busy pose thread skips it)."""
+        """Keep the frame for the preview; hand it to the live pose without waiting (a busy
+        pose thread skips it)."""
         self._last_frame = frame
         if self.live_pose is not None:
             self._pose.submit(self.live_pose.feed, frame)

@@ -15,7 +15,6 @@ class LiveMap:
     def __init__(self, max_range: float = 8.0) -> None:
         self.grid: OccupancyGrid | None = None
         self.max_range = max_range
-        self.scans = 0
 
     def add(self, angles: np.ndarray, ranges: np.ndarray, pose: tuple[float, float, float]) -> None:
         """One revolution seen from ``pose`` (map frame); no-return beams clear nothing."""
@@ -25,4 +24,3 @@ class LiveMap:
             self.grid = OccupancyGrid.empty(RESOLUTION_M, (x - h, y - h, x + h, y + h))
         scan = Scan2D(0, angles, ranges, self.max_range)
         self.grid.integrate(scan, pose, no_return_range=0.0)
-        self.scans += 1

@@ -153,11 +153,9 @@ class Bridge:
         self.pose: tuple[float, float, float] | None = None
         self.stop_event = threading.Event()
         self.sent_drive = False
-        self.counts: dict[str, int] = dict.fromkeys(TOPICS, 0)
 
     def publish(self, topic: str, msg: Any, t_ns: int) -> None:
         self.ch[topic].log(m.serialize(msg), log_time=t_ns)
-        self.counts[topic] += 1
 
     def run(self) -> None:
         """Until ``stop_event``: drive at SEND_HZ, then telemetry, scans, previews, the map."""

@@ -64,11 +64,6 @@ def _quat_yaw(theta: float) -> Any:
     )
 
 
-def yaw_of(q: Any) -> float:
-    """The heading of a (planar) quaternion."""
-    return math.atan2(2 * (q.w * q.z + q.x * q.y), 1 - 2 * (q.y * q.y + q.z * q.z))
-
-
 def pose(x: float, y: float, theta: float, z: float = 0.0) -> Any:
     pt = _t("geometry_msgs/msg/Point")(x=float(x), y=float(y), z=float(z))
     return _t("geometry_msgs/msg/Pose")(position=pt, orientation=_quat_yaw(theta))
