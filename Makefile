@@ -14,6 +14,7 @@ $(STAMP): pyproject.toml
 	$(PY) -m pip install --quiet --upgrade pip
 	$(PY) -m pip install --quiet -e '.[station,dev]'
 	$(PY) -m pip install --quiet torch==2.13.0  # exactly: a looser pin pulls a multi-GB CUDA build
+	command -v chromium || (apt-get update && apt-get install -y chromium)  # the console's browser tests
 	touch $(STAMP)
 
 demo: $(STAMP)

@@ -20,7 +20,7 @@ from collections.abc import Callable
 import numpy as np
 import numpy.typing as npt
 
-from robot.devices.base import Camera, Device, Encoders, Frame, Imu, Lidar
+from robot.devices.base import Camera, Device, Encoders, Frame, Imu, Lidar, Scan
 from shared.records import (
     CameraFrame,
     DriveState,
@@ -112,6 +112,8 @@ class Sampler:
         self._scans: list[LidarScan] = []
         #: samples seen per stream since start, for the achieved rates in telemetry
         self.sample_counts = {"encoders": 0, "imu": 0, "lidar": 0}
+        #: the newest LiDAR revolution, recording or not (the ``scan`` op serves it)
+        self.latest_scan: Scan | None = None
         self.devices: list[Device] = [d for d in (encoders, imu, camera, lidar) if d is not None]
 
     def poll(self) -> None:
@@ -127,6 +129,7 @@ class Sampler:
         if self.lidar is not None:
             for s in self.lidar.read():
                 self.sample_counts["lidar"] += 1
+                self.latest_scan = s
                 self._scans.append(
                     LidarScan(
                         t_start_ns=s.t_start_ns,

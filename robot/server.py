@@ -94,6 +94,7 @@ class ControlServer:
             "config": self._config,
             "pull_open": self._pull_open,
             "pull_chunk": self._pull_chunk,
+            "scan": self._scan,
         }
         self._telemetry_seq = 0
 
@@ -319,3 +320,14 @@ class ControlServer:
         length = min(args.length, MAX_CHUNK_BYTES, layout.size - args.offset)
         data = await loop.run_in_executor(self._files, layout.read, args.offset, length)
         return {"offset": args.offset, "length": len(data)}, data
+
+    async def _scan(self, _args: Any) -> Any:
+        s = self.daemon.sampler.latest_scan
+        if s is None:
+            raise ProtocolError(ErrorCode.NOT_FOUND, "no LiDAR scan yet (is there a LiDAR?)")
+        return {
+            "t_start_ns": s.t_start_ns,
+            "t_end_ns": s.t_end_ns,
+            "angles": s.angles.astype("<f4").tobytes(),
+            "ranges": s.ranges.astype("<f4").tobytes(),
+        }

@@ -73,6 +73,7 @@ OPS: dict[str, type[_Args]] = {
     "config": NoArgs,  # -> the robot's config in effect (a map)
     "pull_open": SessionIdArgs,  # -> ArchiveInfo (computing the digest may take a while)
     "pull_chunk": PullChunkArgs,  # -> {"offset", "length"} + a second frame of raw bytes
+    "scan": NoArgs,  # -> the newest LiDAR revolution (a map); not_found without one
 }
 
 

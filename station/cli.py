@@ -654,6 +654,10 @@ def build_parser() -> argparse.ArgumentParser:
 
     add_import_parser(sub)
     add_map_parser(sub)
+
+    from station.console.command import add_parser as add_console
+
+    add_console(sub)
     return p
 
 

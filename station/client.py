@@ -40,14 +40,35 @@ class RobotTimeout(TimeoutError):
     """No answer in time: the robot is down, unreachable, or does not accept our key."""
 
 
+Keys = tuple[bytes, bytes, bytes]  # (our public, our secret, the robot's public)
+
+
+def link_keys(cfg: StationConfig, insecure: bool) -> Keys | None:
+    """The CurveZMQ keys for the link, or None with ``--insecure``."""
+    if insecure:
+        return None
+    public, secret = load_secret(cfg.keys_path / "station.key_secret")
+    return public, secret, load_public(cfg.robot_key_path)
+
+
+def connect_socket(sock: zmq.Socket[Any], cfg: StationConfig, port: int, keys: Keys | None) -> None:
+    """Heartbeats, the Curve keys (the robot's pinned), and connect to the robot's ``port``."""
+    sock.setsockopt(zmq.LINGER, 0)
+    sock.setsockopt(zmq.HEARTBEAT_IVL, 1000)
+    sock.setsockopt(zmq.HEARTBEAT_TIMEOUT, 3000)
+    if keys is not None:
+        public, secret, server = keys
+        sock.curve_publickey = public
+        sock.curve_secretkey = secret
+        sock.curve_serverkey = server
+    sock.connect(f"tcp://{cfg.robot}:{port}")
+
+
 class RobotClient:
     def __init__(self, cfg: StationConfig, *, insecure: bool = False) -> None:
         self.cfg = cfg
         self.ctx = zmq.Context()
-        self._keys: tuple[bytes, bytes, bytes] | None = None
-        if not insecure:
-            public, secret = load_secret(cfg.keys_path / "station.key_secret")
-            self._keys = (public, secret, load_public(cfg.robot_key_path))
+        self._keys = link_keys(cfg, insecure)
         self.sock = self._socket(zmq.DEALER, cfg.control_port)
         self.sock.setsockopt(zmq.MAXMSGSIZE, MAX_CHUNK_BYTES + 64 * 1024)
         self.sock.setsockopt(zmq.RCVHWM, 0)
@@ -56,15 +77,7 @@ class RobotClient:
 
     def _socket(self, kind: int, port: int) -> zmq.Socket[Any]:
         sock = self.ctx.socket(kind)
-        sock.setsockopt(zmq.LINGER, 0)
-        sock.setsockopt(zmq.HEARTBEAT_IVL, 1000)
-        sock.setsockopt(zmq.HEARTBEAT_TIMEOUT, 3000)
-        if self._keys is not None:
-            public, secret, server = self._keys
-            sock.curve_publickey = public
-            sock.curve_secretkey = secret
-            sock.curve_serverkey = server
-        sock.connect(f"tcp://{self.cfg.robot}:{port}")
+        connect_socket(sock, self.cfg, port, self._keys)
         return sock
 
     def close(self) -> None:
