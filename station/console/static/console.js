@@ -48,6 +48,7 @@ function send(msg) {
 }
 
 function onMessage(m) {
+  if (m.type === "telemetry" || m.type === "scan" || m.type === "hello") changed();
   switch (m.type) {
     case "hello": state.hello = m; state.page = m.page; state.sendHz = m.send_hz; setupHello(); break;
     case "seat": state.driver = m.driver; state.askedBy = m.asked_by; state.pages = m.pages; showSeat(); break;
@@ -78,7 +79,12 @@ function note(text, level = "") {
   setTimeout(() => d.remove(), 5000);
 }
 
-function setPill(el, text, cls) { el.textContent = text; el.className = "pill " + (cls || ""); }
+// DOM writes only when the value changes: each write makes the browser restyle the page,
+// and at 10-20 updates a second that was most of the page's CPU
+function setText(el, text) { if (el.textContent !== text) el.textContent = text; }
+function setData(el, key, value) { if (el.dataset[key] !== value) el.dataset[key] = value; }
+function setClass(el, cls) { if (el.className !== cls) el.className = cls; }
+function setPill(el, text, cls) { setText(el, text); setClass(el, "pill " + (cls || "")); }
 
 // ---------------------------------------------------------------- seat
 
@@ -117,27 +123,36 @@ function onTelemetry(t) {
   state.telemetryAt = performance.now();
   state.estop = t.drive.estop;
   state.warnings = t.warnings;
-  document.body.dataset.estop = String(t.drive.estop);
-  $("estop-state").hidden = !t.drive.estop;
+  setData(document.body, "estop", String(t.drive.estop));
+  if ($("estop-state").hidden !== !t.drive.estop) $("estop-state").hidden = !t.drive.estop;
   const d = t.drive;
-  $("cmd-lin").textContent = fmt(d.cmd_linear); $("cmd-ang").textContent = fmt(d.cmd_angular);
-  $("app-lin").textContent = fmt(d.linear); $("app-ang").textContent = fmt(d.angular);
+  setText($("cmd-lin"), fmt(d.cmd_linear)); setText($("cmd-ang"), fmt(d.cmd_angular));
+  setText($("app-lin"), fmt(d.linear)); setText($("app-ang"), fmt(d.angular));
   const flags = [];
   if (d.estop) flags.push(["E-STOP latched", "bad"]);
   if (d.deadman) flags.push(["deadman stopped it", "warn"]);
-  if (d.last_command_age_s !== null) flags.push([`last command ${d.last_command_age_s.toFixed(1)} s ago`, ""]);
+  if (d.last_command_age_s !== null) flags.push([`last command ${ago(d.last_command_age_s)}`, ""]);
+  const key = JSON.stringify(flags);
+  if ($("drive-flags").dataset.key === key) return afterDrive(t);
+  $("drive-flags").dataset.key = key;
   $("drive-flags").innerHTML = "";
   for (const [text, cls] of flags) {
     const s = document.createElement("span"); s.className = "pill " + cls; s.textContent = text;
     $("drive-flags").appendChild(s);
   }
+  afterDrive(t);
+}
+
+function ago(s) { return s < 1 ? "< 1 s ago" : s < 60 ? `${s.toFixed(0)} s ago` : `${(s / 60).toFixed(0)} min ago`; }
+
+function afterDrive(t) {
   if (t.pose) onPose(t.pose, t.t_ns);
   showHealth(t);
   const s = t.session;
-  $("rec").textContent = s.state === "recording"
+  setText($("rec"), s.state === "recording"
     ? `● recording ${s.id} · ${s.records} records · ${s.duration_s.toFixed(1)} s · ${s.late_ticks} late`
-    : "idle";
-  $("rec").className = s.state === "recording" ? "bad" : "muted";
+    : "idle");
+  setClass($("rec"), s.state === "recording" ? "bad" : "muted");
   showWarnings(t);
   setPill($("link"), "robot link ok", "ok");
 }
@@ -162,7 +177,7 @@ function onPose(p, nowNs) {
       const lin = (dx * Math.cos(a.theta) + dy * Math.sin(a.theta)) / dt;
       let dth = p.theta - a.theta;
       dth = Math.atan2(Math.sin(dth), Math.cos(dth));
-      $("meas-lin").textContent = fmt(lin); $("meas-ang").textContent = fmt(dth / dt);
+      setText($("meas-lin"), fmt(lin)); setText($("meas-ang"), fmt(dth / dt));
     }
   }
 }
@@ -171,6 +186,9 @@ function showHealth(t) {
   const rows = [["device", "health", "rate"]];
   for (const [name, s] of Object.entries(t.sensors)) rows.push([name, s.health, `${s.rate_hz.toFixed(1)} Hz`]);
   const tb = $("health");
+  const key = JSON.stringify(rows);
+  if (tb.dataset.key !== key) {
+  tb.dataset.key = key;
   tb.innerHTML = "";
   rows.forEach((r, i) => {
     const tr = document.createElement("tr");
@@ -182,9 +200,10 @@ function showHealth(t) {
     });
     tb.appendChild(tr);
   });
+  }
   const gb = t.disk_free_mb / 1000;
-  $("disk").textContent = `disk: ${gb >= 1 ? gb.toFixed(1) + " GB" : t.disk_free_mb.toFixed(0) + " MB"} free on the robot`;
-  $("disk").className = t.disk_free_mb < 500 ? "bad" : "muted";
+  setText($("disk"), `disk: ${gb >= 1 ? gb.toFixed(1) + " GB" : t.disk_free_mb.toFixed(0) + " MB"} free on the robot`);
+  setClass($("disk"), t.disk_free_mb < 500 ? "bad" : "muted");
 }
 
 function showWarnings(t) {
@@ -194,10 +213,10 @@ function showWarnings(t) {
   const others = t.warnings.filter((w) => !view.includes(w) && !w.startsWith("deadman") && !w.startsWith("e-stop"));
   const lines = [...view, ...others];
   if (stale && t.pose && !view.some((w) => w.includes("marker not seen"))) lines.unshift(`robot pose ${poseAge().toFixed(1)} s old`);
-  band.hidden = lines.length === 0;
-  band.textContent = lines.join(" · ");
-  band.className = view.some((w) => w.includes("marker not seen")) || stale ? "" : "edge";
-  $("arena").dataset.warning = view.join(" | ");
+  if (band.hidden !== (lines.length === 0)) band.hidden = lines.length === 0;
+  setText(band, lines.join(" · "));
+  setClass(band, view.some((w) => w.includes("marker not seen")) || stale ? "" : "edge");
+  setData($("arena"), "warning", view.join(" | "));
 }
 
 function poseAge() {
@@ -219,7 +238,7 @@ function onPreview(m) {
 
 function onMap(m) {
   const img = new Image();
-  img.onload = () => { state.map = m; state.mapImg = img; };
+  img.onload = () => { state.map = m; state.mapImg = img; changed(); };
   img.src = "data:image/png;base64," + m.png;
 }
 
@@ -247,8 +266,24 @@ function view(canvas) {
   return { scale, ox, oy: h - margin * scale, w, h };
 }
 
+// redrawn only when something new arrived or the page was resized (not 60 times a second:
+// a laptop's fan and a phone's battery would pay for frames that show nothing new)
+// at most DRAW_HZ: telemetry (10 Hz) and scans (~7 Hz) arrive apart, one frame shows both
+const DRAW_HZ = 12;
+let drawQueued = false, lastDraw = 0;
+function changed() {
+  if (drawQueued) return;
+  drawQueued = true;
+  const wait = Math.max(0, lastDraw + 1000 / DRAW_HZ - performance.now());
+  setTimeout(() => requestAnimationFrame(() => { drawQueued = false; lastDraw = performance.now(); draw(); }), wait);
+}
+window.addEventListener("resize", changed);
+
+// the static layers (map, arena, markers, camera view) live in a background canvas,
+// repainted only when the map changes or the page is resized
+const background = { canvas: document.createElement("canvas"), key: "" };
+
 function draw() {
-  requestAnimationFrame(draw);
   const c = $("arena");
   if (!state.hello) return;
   const v = view(c);
@@ -256,18 +291,31 @@ function draw() {
   if (c.width !== Math.round(v.w * dpr) || c.height !== Math.round(v.h * dpr)) {
     c.width = Math.round(v.w * dpr); c.height = Math.round(v.h * dpr); c.style.height = v.h + "px";
   }
-  const g = c.getContext("2d");
-  g.setTransform(dpr, 0, 0, dpr, 0, 0);
-  g.clearRect(0, 0, v.w, v.h);
   const X = (x) => v.ox + x * v.scale, Y = (y) => v.oy - y * v.scale;
+  setData(c, "scale", String(v.scale)); setData(c, "ox", String(v.ox)); setData(c, "oy", String(v.oy));
+  const key = `${c.width}x${c.height}:${state.map ? state.map.scans : -1}`;
+  if (background.key !== key) {
+    background.key = key;
+    background.canvas.width = c.width; background.canvas.height = c.height;
+    const b = background.canvas.getContext("2d");
+    b.setTransform(dpr, 0, 0, dpr, 0, 0);
+    drawBackground(b, X, Y, v);
+  }
+  const g = c.getContext("2d");
+  g.setTransform(1, 0, 0, 1, 0, 0);
+  g.clearRect(0, 0, c.width, c.height);
+  g.drawImage(background.canvas, 0, 0);
+  g.setTransform(dpr, 0, 0, dpr, 0, 0);
+  drawScan(g, X, Y);
+  drawTrail(g, X, Y);
+  drawRobot(g, X, Y, v, c);
+}
+
+function drawBackground(g, X, Y, v) {
   const a = state.hello.arena;
-  c.dataset.scale = String(v.scale); c.dataset.ox = String(v.ox); c.dataset.oy = String(v.oy);
-  // the live occupancy map, then the arena and its markers
-  if (state.mapImg) {
+  if (state.mapImg) { // the live occupancy map under everything
     const [x0, y0, x1, y1] = state.map.extent;
-    g.globalAlpha = 0.85;
     g.drawImage(state.mapImg, X(x0), Y(y1), (x1 - x0) * v.scale, (y1 - y0) * v.scale);
-    g.globalAlpha = 1;
   }
   g.strokeStyle = "#8a94a3"; g.lineWidth = 2;
   g.strokeRect(X(0), Y(a.height), a.width * v.scale, a.height * v.scale);
@@ -280,9 +328,6 @@ function draw() {
     g.fillStyle = "#111"; g.fillText(String(m.id), X(cx), Y(cy));
   }
   drawFov(g, X, Y, v);
-  drawScan(g, X, Y);
-  drawTrail(g, X, Y);
-  drawRobot(g, X, Y, v, c);
 }
 
 function drawFov(g, X, Y, v) {
@@ -306,7 +351,9 @@ function drawScan(g, X, Y) {
   const s = state.scan;
   if (!s) return;
   g.fillStyle = "#ff4fd8";
-  for (const [x, y] of s.points) g.fillRect(X(x) - 1.5, Y(y) - 1.5, 3, 3);
+  g.beginPath(); // one path, one fill: 360 separate fills cost a software renderer dearly
+  for (const [x, y] of s.points) g.rect(X(x) - 1.5, Y(y) - 1.5, 3, 3);
+  g.fill();
 }
 
 function drawTrail(g, X, Y) {
@@ -323,11 +370,11 @@ function drawRobot(g, X, Y, v, c) {
   const stale = poseAge() > POSE_STALE_S;
   const [len, wid] = state.hello.robot_size;
   const px = X(p.x), py = Y(p.y);
-  c.dataset.pose = stale ? "stale" : "live";
-  c.dataset.poseX = p.x.toFixed(4); c.dataset.poseY = p.y.toFixed(4);
-  c.dataset.poseTheta = p.theta.toFixed(4);
-  c.dataset.posePx = px.toFixed(2); c.dataset.posePy = py.toFixed(2);
-  c.dataset.poseUpdates = String(state.poseUpdates);
+  setData(c, "pose", stale ? "stale" : "live");
+  setData(c, "poseX", p.x.toFixed(4)); setData(c, "poseY", p.y.toFixed(4));
+  setData(c, "poseTheta", p.theta.toFixed(4));
+  setData(c, "posePx", px.toFixed(2)); setData(c, "posePy", py.toFixed(2));
+  setData(c, "poseUpdates", String(state.poseUpdates));
   g.save();
   g.translate(px, py); g.rotate(-p.theta);
   const L = len * v.scale, W = wid * v.scale;
@@ -343,7 +390,7 @@ function drawRobot(g, X, Y, v, c) {
   }
 }
 
-$("clear-trail").onclick = () => { state.trail = []; };
+$("clear-trail").onclick = () => { state.trail = []; changed(); };
 
 // ---------------------------------------------------------------- driving
 
@@ -384,7 +431,7 @@ function gamepadCommand() {
   for (const gp of pads) {
     if (!gp || !gp.connected) continue;
     const held = gp.buttons[DEADMAN_BUTTON] && gp.buttons[DEADMAN_BUTTON].pressed;
-    $("source").textContent = `gamepad: ${held ? "LB held" : "hold LB to drive"}`;
+    setText($("source"), `gamepad: ${held ? "LB held" : "hold LB to drive"}`);
     if (!held) return null;
     const lim = state.hello.limits;
     const turn = gp.axes.length >= 3 ? gp.axes[2] : gp.axes[0];
@@ -408,15 +455,15 @@ function tick() {
   if (cmd && isDriver() && !state.estop) {
     send({ type: "drive", linear: cmd.linear, angular: cmd.angular });
     state.sending = true;
-    $("source").textContent = `${cmd.src}: sending`;
+    setText($("source"), `${cmd.src}: sending`);
   } else if (state.sending) {
     send({ type: "stop" }); // once, then quiet: the robot's deadman guards the rest
     state.sending = false;
-    $("source").textContent = "";
+    setText($("source"), "");
   } else if (cmd && !isDriver()) {
-    $("source").textContent = "watching: take control to drive";
+    setText($("source"), "watching: take control to drive");
   }
-  document.body.dataset.sending = String(state.sending);
+  setData(document.body, "sending", String(state.sending));
 }
 
 // the touch pad (pointer events: finger, pen or mouse)
@@ -525,5 +572,4 @@ setInterval(tick, 50); // SEND_HZ = 20, as station drive
 setInterval(() => {
   if (state.telemetry && performance.now() - state.telemetryAt > 1500) setPill($("link"), "no telemetry from the robot", "bad");
 }, 500);
-requestAnimationFrame(draw);
 connect();

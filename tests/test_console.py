@@ -1,0 +1,426 @@
+"""The operator's console in a real browser (Playwright on Debian's Chromium) against robotd.
+
+One robotd on the simulated rig, one ``station console`` and one browser for the module;
+each test opens its own pages and leaves the robot stopped and released.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import re
+import subprocess
+import sys
+import time
+import urllib.error
+import urllib.request
+from collections.abc import Iterator
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from shared.session import SessionReader
+from station.console.seat import Relay, Seat
+from tests.conftest import RobotLink, StallProbe, terminate, wait_for
+
+CHROMIUM = Path("/usr/bin/chromium")
+CHROMIUM_ARGS = [
+    "--headless",
+    "--no-sandbox",
+    "--disable-gpu",
+    "--disable-background-networking",
+    "--disable-component-update",
+    "--disable-sync",
+    "--no-first-run",
+]
+
+needs_browser = pytest.mark.skipif(
+    not CHROMIUM.exists(), reason="needs Debian's chromium (make test installs it)"
+)
+
+
+# -- the seat and the relay (pure logic) ---------------------------------------------------
+
+
+def test_seat_one_driver_and_hand_over() -> None:
+    seat = Seat()
+    assert seat.take("a") and seat.driver == "a"
+    assert not seat.take("b") and seat.driver == "a"
+    assert seat.ask("b") and seat.asked_by == "b"
+    assert not seat.hand_over("b", "b")  # only the driver hands over
+    assert seat.hand_over("a", "b") and seat.driver == "b" and seat.asked_by is None
+    assert not seat.leave("a")
+    assert seat.leave("b") and seat.driver is None
+    assert seat.take("a")
+
+
+def test_relay_owes_one_stop_when_the_stream_goes_quiet() -> None:
+    r = Relay()
+    r.command(0.2, 0.0, now=10.0)
+    assert not r.owes_stop(10.1)  # within the gap: the page is still sending
+    assert r.owes_stop(10.2)
+    assert not r.owes_stop(10.3)  # once, then quiet: the station never keeps it alive
+    r.command(0.0, 0.0, now=11.0)
+    assert not r.owes_stop(12.0)  # a zero command is not a motion
+
+
+# -- fixtures ------------------------------------------------------------------------------
+
+
+class Console:
+    def __init__(self, link: RobotLink) -> None:
+        self.log = open(link.root / "console.log", "w")  # noqa: SIM115 (closed by terminate)
+        self.proc = subprocess.Popen(
+            [
+                sys.executable,
+                "-m",
+                "station.cli",
+                "console",
+                "--listen",
+                "127.0.0.1:0",
+                "--no-browser",
+            ],
+            stdout=subprocess.PIPE,
+            stderr=self.log,
+            text=True,
+            env=link.env,
+        )
+        assert self.proc.stdout is not None
+        line = self.proc.stdout.readline()
+        m = re.search(r"(http://\S+)/\?token=(\S+)", line)
+        if m is None:
+            terminate(self.proc, self.log)
+            log = (link.root / "console.log").read_text()
+            raise AssertionError(f"no URL from station console: {line!r}\n{log}")
+        self.base, self.token = m.group(1), m.group(2)
+        self.url = f"{self.base}/?token={self.token}"
+
+
+@pytest.fixture(scope="module")
+def console(module_link: RobotLink) -> Iterator[Console]:
+    c = Console(module_link)
+    try:
+        yield c
+    finally:
+        terminate(c.proc, c.log)
+
+
+@pytest.fixture(scope="module")
+def browser() -> Iterator[Any]:
+    if not CHROMIUM.exists():
+        pytest.skip("needs Debian's chromium (make test installs it)")
+    from playwright.sync_api import sync_playwright
+
+    with sync_playwright() as pw:
+        b = pw.chromium.launch(executable_path=str(CHROMIUM), args=CHROMIUM_ARGS)
+        try:
+            yield b
+        finally:
+            b.close()
+
+
+@pytest.fixture(scope="module")
+def robot(module_link: RobotLink) -> Iterator[Any]:
+    client = module_link.client()
+    try:
+        yield client
+    finally:
+        client.close()  # type: ignore[attr-defined]
+
+
+@pytest.fixture
+def fresh(robot: Any) -> Iterator[None]:
+    """Each test starts and ends with the robot stopped and the e-stop released."""
+    yield
+    robot.call("release")
+    robot.call("stop")
+
+
+def drive(robot: Any) -> dict[str, Any]:
+    d: dict[str, Any] = robot.call("status")["drive"]
+    return d
+
+
+def open_page(browser: Any, console: Console, *, gamepad: bool = False) -> Any:
+    page = browser.new_page(viewport={"width": 1366, "height": 768})
+    if gamepad:  # the Gamepad API, faked in the page: the test moves its sticks and buttons
+        page.add_init_script(
+            """
+            window.__pad = {connected: true, id: "fake", index: 0, mapping: "standard",
+              axes: [0, 0, 0, 0],
+              buttons: Array.from({length: 17}, () => ({pressed: false, value: 0}))};
+            navigator.getGamepads = () => [window.__pad];
+            """
+        )
+    page.goto(console.url)
+    page.wait_for_function("document.body.dataset.ws === 'open'", timeout=15000)
+    page.wait_for_function("document.querySelector('#pattern').options.length > 0")
+    return page
+
+
+def take_control(page: Any) -> None:
+    page.click("#take")
+    page.wait_for_function("document.body.dataset.seat === 'driver'")
+
+
+def wait_moving(robot: Any, timeout: float = 5.0) -> bool:
+    return wait_for(lambda: drive(robot)["linear"] > 0.01, timeout)
+
+
+def wait_stopped(robot: Any, timeout: float = 5.0) -> bool:
+    return wait_for(lambda: drive(robot)["linear"] == 0.0 and drive(robot)["left"] == 0.0, timeout)
+
+
+def page_pose_m(page: Any) -> tuple[float, float]:
+    """The robot's place as the page draws it: canvas pixels back to metres."""
+    d = page.eval_on_selector("#arena", "e => ({...e.dataset})")
+    scale, ox, oy = float(d["scale"]), float(d["ox"]), float(d["oy"])
+    return (float(d["posePx"]) - ox) / scale, (oy - float(d["posePy"])) / scale
+
+
+# -- browser tests ---------------------------------------------------------------------
+
+
+@needs_browser
+def test_page_shows_the_robot_where_the_simulator_has_it(
+    browser: Any, console: Console, robot: Any, module_link: RobotLink, fresh: None
+) -> None:
+    page = open_page(browser, console)
+    page.wait_for_function("document.querySelector('#arena').dataset.pose === 'live'")
+    # the simulator's own pose: a short session writes it to sim_truth.csv
+    sid = robot.call("session_start", label="truth")["id"]
+    time.sleep(1.0)
+    robot.call("session_stop")
+    truth = SessionReader(module_link.state / "sessions" / sid).sim_truth()
+    assert truth is not None and len(truth.x) > 0
+    page.wait_for_timeout(300)
+    x, y = page_pose_m(page)
+    err = ((x - truth.x[-1]) ** 2 + (y - truth.y[-1]) ** 2) ** 0.5
+    assert err < 0.02, (x, y, truth.x[-1], truth.y[-1])
+    # the markers and the camera's view are drawn from the survey and the robot's config
+    hello_fov = page.evaluate("state.hello.fov")
+    assert hello_fov is not None and len(hello_fov) >= 4
+    assert page.evaluate("state.hello.arena.markers.length") == 15
+    page.close()
+
+
+@needs_browser
+def test_holding_w_drives_and_releasing_stops(
+    browser: Any, console: Console, robot: Any, fresh: None
+) -> None:
+    page = open_page(browser, console)
+    take_control(page)
+    page.keyboard.down("w")
+    assert wait_moving(robot), drive(robot)
+    page.keyboard.up("w")
+    assert wait_stopped(robot), drive(robot)
+    assert drive(robot)["deadman"] is False  # the page's own stop did it, not the deadman
+    page.close()
+
+
+@needs_browser
+def test_closing_the_tab_mid_drive_stops_within_half_a_second(
+    browser: Any, console: Console, robot: Any, fresh: None
+) -> None:
+    page = open_page(browser, console)
+    take_control(page)
+    page.keyboard.down("w")
+    assert wait_moving(robot)
+    with StallProbe() as probe:
+        t0 = time.monotonic()
+        page.close()
+        assert wait_stopped(robot, timeout=3.0)
+        took = time.monotonic() - t0
+    assert took < 0.5 + probe.max_late_s, (took, probe.max_late_s)
+
+
+@needs_browser
+def test_estop_latches_refuses_drive_until_released_on_purpose(
+    browser: Any, console: Console, robot: Any, fresh: None
+) -> None:
+    page = open_page(browser, console)
+    take_control(page)
+    page.click("#estop")
+    page.wait_for_function("document.body.dataset.estop === 'true'")
+    assert drive(robot)["estop"] is True
+    page.keyboard.down("w")
+    page.wait_for_timeout(600)
+    assert drive(robot)["linear"] == 0.0
+    page.keyboard.up("w")
+    page.click("#release")  # a plain click is not a release
+    page.wait_for_timeout(400)
+    assert drive(robot)["estop"] is True
+    box = page.locator("#release").bounding_box()
+    page.mouse.move(box["x"] + box["width"] / 2, box["y"] + box["height"] / 2)
+    page.mouse.down()
+    page.wait_for_timeout(1300)
+    page.mouse.up()
+    page.wait_for_function("document.body.dataset.estop === 'false'")
+    page.keyboard.down("w")
+    assert wait_moving(robot)
+    page.keyboard.up("w")
+    assert wait_stopped(robot)
+    page.close()
+
+
+@needs_browser
+def test_a_second_page_cannot_drive_until_handed_over(
+    browser: Any, console: Console, robot: Any, fresh: None
+) -> None:
+    first = open_page(browser, console)
+    take_control(first)
+    second = open_page(browser, console)
+    second.click("#take")  # asks; the seat stays with the first
+    first.wait_for_function("!document.querySelector('#asked').hidden")
+    assert second.evaluate("document.body.dataset.seat") == "watcher"
+    second.keyboard.down("w")
+    second.wait_for_timeout(600)
+    assert drive(robot)["linear"] == 0.0
+    second.keyboard.up("w")
+    first.click("#handover")
+    second.wait_for_function("document.body.dataset.seat === 'driver'")
+    second.keyboard.down("w")
+    assert wait_moving(robot)
+    second.keyboard.up("w")
+    assert wait_stopped(robot)
+    first.close()
+    second.close()
+
+
+@needs_browser
+def test_session_from_the_page_is_listed_and_pulled_verified(
+    browser: Any, console: Console, robot: Any, module_link: RobotLink, fresh: None
+) -> None:
+    page = open_page(browser, console)
+    take_control(page)
+    page.fill("#label", "from-the-page")
+    page.click("#start")
+    page.wait_for_function("document.querySelector('#rec').textContent.includes('recording')")
+    page.wait_for_timeout(1500)
+    page.click("#stop-session")
+    page.wait_for_function("!document.querySelector('#rec').textContent.includes('recording')")
+    r = module_link.station("session", "list", "--json")
+    assert r.returncode == 0, r.stderr
+    rows = [row for row in json.loads(r.stdout) if row["label"] == "from-the-page"]
+    assert len(rows) == 1 and rows[0]["records"] > 0
+    sid = rows[0]["id"]
+    page.click("#list")
+    page.wait_for_selector(f"tr[data-session='{sid}'] button.pull")
+    page.evaluate(
+        """() => { window.__pulls = [];
+        const bar = document.querySelector('#pull-progress');
+        new MutationObserver(() => window.__pulls.push([bar.value, bar.max]))
+          .observe(bar, {attributes: true}); }"""
+    )
+    page.click(f"tr[data-session='{sid}'] button.pull")
+    page.wait_for_function(
+        "document.querySelector('#pull-state').dataset.state !== 'running' && "
+        "document.querySelector('#pull-state').dataset.state !== undefined",
+        timeout=30000,
+    )
+    assert page.eval_on_selector("#pull-state", "e => e.dataset.state") == "verified"
+    seen = page.evaluate("window.__pulls")
+    assert any(v < m for v, m in seen), seen  # the bar showed the download under way
+    value, top = page.evaluate(
+        "[document.querySelector('#pull-progress').value, "
+        "document.querySelector('#pull-progress').max]"
+    )
+    assert value == top > 0
+    assert (module_link.data / sid / "manifest.json").exists()
+    page.close()
+
+
+@needs_browser
+def test_gamepad_drives_and_letting_go_of_its_deadman_stops(
+    browser: Any, console: Console, robot: Any, fresh: None
+) -> None:
+    page = open_page(browser, console, gamepad=True)
+    take_control(page)
+    page.evaluate("window.__pad.axes[1] = -0.8")  # stick forward, deadman not held
+    page.wait_for_timeout(500)
+    assert drive(robot)["linear"] == 0.0
+    page.evaluate("window.__pad.buttons[4] = {pressed: true, value: 1}")
+    assert wait_moving(robot)
+    page.evaluate("window.__pad.buttons[4] = {pressed: false, value: 0}")  # stick still forward
+    assert wait_stopped(robot)
+    page.close()
+
+
+def _ws_status(url: str, origin: str) -> int:
+    import aiohttp
+
+    async def go() -> int:
+        async with aiohttp.ClientSession() as s:
+            try:
+                async with s.ws_connect(url, headers={"Origin": origin}) as ws:
+                    await ws.close()
+                    return 101
+            except aiohttp.WSServerHandshakeError as e:
+                return e.status
+
+    return _off_loop(go)
+
+
+def _off_loop(coro: Any) -> Any:
+    """Run a coroutine in a thread of its own (Playwright's sync API holds this one's loop)."""
+    with ThreadPoolExecutor(1) as pool:
+        return pool.submit(lambda: asyncio.run(coro())).result()
+
+
+def _http_status(url: str) -> int:
+    try:
+        with urllib.request.urlopen(url, timeout=5) as r:
+            return int(r.status)
+    except urllib.error.HTTPError as e:
+        return e.code
+
+
+def test_without_the_token_or_from_another_origin_it_is_refused(console: Console) -> None:
+    base, token = console.base, console.token
+    assert _http_status(f"{base}/") == 403
+    assert _http_status(f"{base}/?token=wrong") == 403
+    assert _http_status(console.url) == 200
+    ws = base.replace("http://", "ws://") + "/ws"
+    assert _ws_status(f"{ws}", base) == 403
+    assert _ws_status(f"{ws}?token={token}", "http://evil.example") == 403
+    assert _ws_status(f"{ws}?token={token}", base) == 101
+    # only the page's own files: no path reaches the keys
+    for path in ("station.key_secret", "..%2F..%2Fstation-keys%2Fstation.key_secret"):
+        assert _http_status(f"{base}/static/{path}?token={token}") == 404
+
+
+def test_hostile_messages_leave_the_console_serving(console: Console, robot: Any) -> None:
+    import aiohttp
+
+    ws_url = console.base.replace("http://", "ws://") + f"/ws?token={console.token}"
+
+    async def go() -> list[str]:
+        kinds: list[str] = []
+        async with (
+            aiohttp.ClientSession() as s,
+            s.ws_connect(ws_url, headers={"Origin": console.base}) as ws,
+        ):
+            for junk in (
+                "not json",
+                "[1, 2]",
+                '{"type": "drive", "linear": "fast", "angular": 0}',
+                '{"type": "drive", "linear": 1e999, "angular": 0}',
+                '{"type": "pull", "id": "../../etc"}',
+                '{"type": 42}',
+            ):
+                await ws.send_str(junk)
+            await ws.send_str('{"type": "take"}')
+            await ws.send_str('{"type": "drive", "linear": NaN, "angular": 0}')
+            await ws.send_str('{"type": "sessions"}')
+            deadline = time.monotonic() + 10
+            while time.monotonic() < deadline and "sessions" not in kinds:
+                msg = await ws.receive_json(timeout=10)
+                kinds.append(msg["type"])
+        return kinds
+
+    kinds = _off_loop(go)
+    assert "sessions" in kinds and "hello" in kinds
+    assert drive(robot)["linear"] == 0.0
+    assert console.proc.poll() is None
