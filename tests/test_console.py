@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import asyncio
 import json
+import math
 import re
 import subprocess
 import sys
@@ -22,6 +23,7 @@ from typing import Any
 import pytest
 
 from shared.session import SessionReader
+from station.console.livemap import PoseHistory
 from station.console.seat import Relay, Seat
 from tests.conftest import RobotLink, StallProbe, terminate, wait_for
 
@@ -64,6 +66,19 @@ def test_relay_owes_one_stop_when_the_stream_goes_quiet() -> None:
     assert not r.owes_stop(10.3)  # once, then quiet: the station never keeps it alive
     r.command(0.0, 0.0, now=11.0)
     assert not r.owes_stop(12.0)  # a zero command is not a motion
+
+
+def test_scans_are_drawn_at_the_pose_of_their_own_time() -> None:
+    h = PoseHistory()
+    h.add(1_000_000_000, 1.0, 0.5, 3.1)
+    h.add(1_100_000_000, 1.1, 0.5, -3.1)  # across the +-pi seam
+    h.add(1_100_000_000, 9.0, 9.0, 0.0)  # a repeat of the same time is ignored
+    x, y, theta = h.at(1_050_000_000) or (0.0, 0.0, 0.0)
+    assert abs(x - 1.05) < 1e-9 and y == 0.5
+    assert abs(abs(theta) - math.pi) < 1e-6  # the short way round, not through 0
+    assert h.at(1_200_000_000) is None  # newer than the newest pose: wait for one
+    h.add(2_000_000_000, 2.0, 0.5, 0.0)  # the marker was lost for 0.9 s
+    assert h.at(1_500_000_000) is None
 
 
 # -- fixtures ------------------------------------------------------------------------------

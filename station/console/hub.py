@@ -30,7 +30,7 @@ from station.client import RobotError, RobotTimeout
 from station.config import StationConfig
 from station.console.fov import field_of_view
 from station.console.link import AsyncLink
-from station.console.livemap import LiveMap
+from station.console.livemap import LiveMap, PoseHistory
 from station.console.seat import Relay, Seat
 from station.teleop_keys import SEND_HZ
 
@@ -41,8 +41,8 @@ PREVIEW_HZ = 5.0
 PREVIEW_WIDTH = 480
 #: The LiDAR turns at 5-10 Hz; asking faster only repeats the same revolution.
 SCAN_HZ = 8.0
-#: A scan is drawn at the camera's pose only if the pose is this fresh (else it smears).
-POSE_FRESH_S = 0.3
+#: A scan waits at most this long for a camera pose after its time (see livemap.py).
+POSE_WAIT_S = 1.0
 #: When the robot lacks an op (an older robotd), ask again this seldom.
 RETRY_S = 5.0
 #: Messages a slow page may have queued before it misses some (previews, telemetry).
@@ -97,6 +97,7 @@ class Hub:
         self.telemetry: Telemetry | None = None
         self.hello: dict[str, Any] = {}
         self.livemap = LiveMap(3.0, 1.5)  # replaced once the survey is known (start)
+        self.poses = PoseHistory()
         self.pattern_task: asyncio.Task[None] | None = None
         self.pull_task: asyncio.Task[None] | None = None
         self._tasks: list[asyncio.Task[None]] = []
@@ -166,6 +167,8 @@ class Hub:
 
     def _on_telemetry(self, t: Telemetry) -> None:
         self.telemetry = t
+        if t.pose is not None:
+            self.poses.add(t.pose.t_ns, t.pose.x, t.pose.y, t.pose.theta)
         if self.pages:
             self.broadcast(self._telemetry_message(t))
 
@@ -204,6 +207,7 @@ class Hub:
     async def _scan_loop(self) -> None:
         last_t = -1
         next_map = 0.0
+        pending: list[dict[str, Any]] = []  # scans waiting for a pose after their time
         while True:
             await asyncio.sleep(1.0 / SCAN_HZ)
             if not self.pages:
@@ -216,16 +220,20 @@ class Hub:
                 continue  # not_found: no LiDAR, or none yet
             except RobotTimeout:
                 continue
-            if s["t_end_ns"] == last_t:
-                continue
-            last_t = s["t_end_ns"]
-            t = self.telemetry
-            pose = t.pose if t is not None else None
-            fresh = pose is not None and abs(s["t_end_ns"] - pose.t_ns) / 1e9 < POSE_FRESH_S
-            if pose is None or not fresh:
-                continue  # no pose to draw it at
-            msg = self.livemap.add(s, (pose.x, pose.y, pose.theta))
-            self.broadcast(msg)
+            if s["t_end_ns"] != last_t:
+                last_t = s["t_end_ns"]
+                pending.append(s)
+            newest = self.poses.newest_t()
+            keep = []
+            for scan in pending:
+                mid = (scan["t_start_ns"] + scan["t_end_ns"]) // 2
+                if newest is not None and mid <= newest:
+                    pose = self.poses.at(mid)
+                    if pose is not None:
+                        self.broadcast(self.livemap.add(scan, pose))
+                elif newest is None or (mid - newest) / 1e9 < POSE_WAIT_S:
+                    keep.append(scan)
+            pending = keep
             now = time.monotonic()
             if now >= next_map:
                 next_map = now + 1.0

@@ -2,13 +2,20 @@
 
 ``station.lidar.grid`` does the integration; this turns a ``scan`` reply into
 a ``Scan2D``, and the grid into a small transparent PNG for the page (unknown
-cells clear, free light, occupied dark), rows flipped so that the image's
+cells clear, free bluish, occupied bright), rows flipped so that the image's
 top is the arena's far side (+y), as the page draws the arena.
+
+The camera's pose reaches the station later than the scan (the pose thread
+works on a frame for a while), so a scan is held until a pose at or after
+its mid-revolution time has arrived and is then drawn at the pose
+interpolated between the two that bracket it (``PoseHistory``). Taking the
+newest pose instead smears the walls into double lines while the robot turns.
 """
 
 from __future__ import annotations
 
 import base64
+import math
 from typing import Any
 
 import cv2
@@ -23,6 +30,39 @@ MARGIN = 0.3  # m of grid beyond the arena's walls
 #: clearing along them would streak the map through its walls.
 NO_RETURN_RANGE = 0.0
 MAX_RANGE = 8.0
+
+
+#: Two poses further apart than this do not bracket a scan (the marker was lost between).
+MAX_POSE_GAP_S = 0.5
+#: Poses kept; a scan older than the oldest is dropped.
+HISTORY = 64
+
+
+class PoseHistory:
+    """Recent (t_ns, x, y, theta) of the camera's live pose, oldest first."""
+
+    def __init__(self) -> None:
+        self.poses: list[tuple[int, float, float, float]] = []
+
+    def add(self, t_ns: int, x: float, y: float, theta: float) -> None:
+        if self.poses and t_ns <= self.poses[-1][0]:
+            return  # the same pose again (telemetry repeats it until a new frame is done)
+        self.poses.append((t_ns, x, y, theta))
+        del self.poses[:-HISTORY]
+
+    def newest_t(self) -> int | None:
+        return self.poses[-1][0] if self.poses else None
+
+    def at(self, t_ns: int) -> Pose | None:
+        """The pose at ``t_ns``, interpolated; None outside the history or across a gap."""
+        for (t0, x0, y0, a0), (t1, x1, y1, a1) in zip(self.poses, self.poses[1:], strict=False):
+            if t0 <= t_ns <= t1:
+                if (t1 - t0) / 1e9 > MAX_POSE_GAP_S:
+                    return None
+                f = (t_ns - t0) / (t1 - t0)
+                da = math.atan2(math.sin(a1 - a0), math.cos(a1 - a0))
+                return (x0 + f * (x1 - x0), y0 + f * (y1 - y0), a0 + f * da)
+        return None
 
 
 class LiveMap:

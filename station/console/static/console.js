@@ -147,6 +147,7 @@ function ago(s) { return s < 1 ? "< 1 s ago" : s < 60 ? `${s.toFixed(0)} s ago` 
 
 function afterDrive(t) {
   if (t.pose) onPose(t.pose, t.t_ns);
+  if (poseAge() > POSE_STALE_S) { setText($("meas-lin"), "–"); setText($("meas-ang"), "–"); }
   showHealth(t);
   const s = t.session;
   setText($("rec"), s.state === "recording"
