@@ -252,6 +252,22 @@ def test_closing_the_tab_mid_drive_stops_within_half_a_second(
 
 
 @needs_browser
+def test_a_page_that_goes_quiet_is_not_kept_alive_by_the_station(
+    browser: Any, console: Console, robot: Any, fresh: None
+) -> None:
+    page = open_page(browser, console)
+    take_control(page)
+    page.keyboard.down("w")
+    assert wait_moving(robot)
+    page.evaluate("window.send = () => {}")  # as a laptop asleep: its socket open, silent
+    assert wait_stopped(robot, timeout=3.0)
+    page.wait_for_timeout(300)
+    assert drive(robot)["linear"] == 0.0  # and nothing restarts it
+    page.keyboard.up("w")
+    page.close()
+
+
+@needs_browser
 def test_estop_latches_refuses_drive_until_released_on_purpose(
     browser: Any, console: Console, robot: Any, fresh: None
 ) -> None:
@@ -313,7 +329,7 @@ def test_session_from_the_page_is_listed_and_pulled_verified(
     page.fill("#label", "from-the-page")
     page.click("#start")
     page.wait_for_function("document.querySelector('#rec').textContent.includes('recording')")
-    page.wait_for_timeout(1500)
+    page.wait_for_timeout(800)
     page.click("#stop-session")
     page.wait_for_function("!document.querySelector('#rec').textContent.includes('recording')")
     r = module_link.station("session", "list", "--json")

@@ -116,7 +116,11 @@ $("handover").onclick = () => { stopInputs(); send({ type: "hand_over", to: stat
 
 // ---------------------------------------------------------------- telemetry
 
-function fmt(v, d = 2) { return v === null || v === undefined ? "–" : (v >= 0 ? "+" : "") + v.toFixed(d); }
+function fmt(v, d = 2) {
+  if (v === null || v === undefined) return "–";
+  const t = Math.abs(v).toFixed(d);
+  return Number(t) === 0 ? t : (v > 0 ? "+" : "−") + t;
+}
 
 function onTelemetry(t) {
   state.telemetry = t;
