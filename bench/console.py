@@ -17,6 +17,10 @@ alternating 0.20 / 0.25 rad/s so each command changes the set-point). Per phase:
 - with the console: the page's pose updates and preview frames per second,
   counted by the page itself (``data-pose-updates``, ``data-frames``).
 
+A third phase per round runs no console but a plain busy process taking the
+CPU share the browser and the console took: it tells the console's own cost
+from what any program competing for this machine's cores does to the robot.
+
     python bench/console.py [--seconds 20] [--rounds 2]
 """
 
@@ -30,6 +34,7 @@ import subprocess
 import sys
 import tempfile
 import time
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -44,15 +49,8 @@ sys.path.insert(0, str(BENCH.parent))
 
 from link import ENV, TICK, Robot, pct  # noqa: E402
 
-CHROMIUM_ARGS = [
-    "--headless",
-    "--no-sandbox",
-    "--disable-gpu",
-    "--disable-background-networking",
-    "--disable-component-update",
-    "--disable-sync",
-    "--no-first-run",
-]
+from station.console.headless import launch  # noqa: E402
+
 out = Console()
 
 
@@ -67,6 +65,29 @@ class Phase:
     one_way_ms: np.ndarray
     pose_hz: float = float("nan")
     preview_hz: float = float("nan")
+    label: str = ""
+
+
+BURN = """
+import sys, time
+duty = float(sys.argv[1])
+while True:
+    t = time.monotonic()
+    while time.monotonic() - t < 0.01 * duty:
+        pass
+    time.sleep(0.01 * (1 - duty))
+"""
+
+
+@contextlib.contextmanager
+def burner(share: float) -> Iterator[None]:
+    """A process busy ``share`` of one core: the browser's CPU without the console."""
+    proc = subprocess.Popen([sys.executable, "-c", BURN, str(min(max(share, 0.0), 1.0))])
+    try:
+        yield
+    finally:
+        proc.kill()
+        proc.wait()
 
 
 def proc_cpu_s(pid: int) -> float:
@@ -185,9 +206,7 @@ def main() -> None:
         phases: list[Phase] = []
         try:
             with sync_playwright() as pw:
-                browser = pw.chromium.launch(
-                    executable_path="/usr/bin/chromium", args=CHROMIUM_ARGS
-                )
+                browser = launch(pw)
                 time.sleep(2.0)  # the robot's live pose calibrates on its first frames
                 for r in range(args.rounds):
                     out.print(f"round {r + 1}/{args.rounds}: no console")
@@ -197,8 +216,15 @@ def main() -> None:
                     page.goto(url)
                     page.wait_for_function("document.body.dataset.ws === 'open'")
                     page.wait_for_timeout(1000)
-                    phases.append(phase(robot, args.seconds, proc.pid, page))
+                    with_page = phase(robot, args.seconds, proc.pid, page)
+                    phases.append(with_page)
                     page.close()
+                    share = (with_page.browser_cpu + with_page.console_cpu) / 100
+                    out.print(f"round {r + 1}/{args.rounds}: no console, a burner at {share:.0%}")
+                    with burner(share):
+                        burned = phase(robot, args.seconds, None, None)
+                    burned.label = f"burner {share:.0%}"
+                    phases.append(burned)
                 browser.close()
         finally:
             proc.terminate()
@@ -228,7 +254,7 @@ def report(phases: list[Phase], seconds: float) -> None:
 
     for p in phases:
         t.add_row(
-            "one page" if p.console else "none",
+            p.label or ("one page" if p.console else "none"),
             str(p.records),
             str(p.late_ticks),
             f(p.robot_cpu),

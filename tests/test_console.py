@@ -17,26 +17,15 @@ import urllib.error
 import urllib.request
 from collections.abc import Iterator
 from concurrent.futures import ThreadPoolExecutor
-from pathlib import Path
 from typing import Any
 
 import pytest
 
 from shared.session import SessionReader
+from station.console.headless import CHROMIUM, launch
 from station.console.livemap import PoseHistory
 from station.console.seat import Relay, Seat
 from tests.conftest import RobotLink, StallProbe, terminate, wait_for
-
-CHROMIUM = Path("/usr/bin/chromium")
-CHROMIUM_ARGS = [
-    "--headless",
-    "--no-sandbox",
-    "--disable-gpu",
-    "--disable-background-networking",
-    "--disable-component-update",
-    "--disable-sync",
-    "--no-first-run",
-]
 
 needs_browser = pytest.mark.skipif(
     not CHROMIUM.exists(), reason="needs Debian's chromium (make test installs it)"
@@ -129,7 +118,7 @@ def browser() -> Iterator[Any]:
     from playwright.sync_api import sync_playwright
 
     with sync_playwright() as pw:
-        b = pw.chromium.launch(executable_path=str(CHROMIUM), args=CHROMIUM_ARGS)
+        b = launch(pw)
         try:
             yield b
         finally:
@@ -188,6 +177,15 @@ def wait_stopped(robot: Any, timeout: float = 5.0) -> bool:
     return wait_for(lambda: drive(robot)["linear"] == 0.0 and drive(robot)["left"] == 0.0, timeout)
 
 
+def driving_page(browser: Any, console: Console, robot: Any) -> Any:
+    """A page in the driver's seat, holding w, with the robot moving."""
+    page = open_page(browser, console)
+    take_control(page)
+    page.keyboard.down("w")
+    assert wait_moving(robot), drive(robot)
+    return page
+
+
 def page_pose_m(page: Any) -> tuple[float, float]:
     """The robot's place as the page draws it: canvas pixels back to metres."""
     d = page.eval_on_selector("#arena", "e => ({...e.dataset})")
@@ -214,6 +212,10 @@ def test_page_shows_the_robot_where_the_simulator_has_it(
     x, y = page_pose_m(page)
     err = ((x - truth.x[-1]) ** 2 + (y - truth.y[-1]) ** 2) ** 0.5
     assert err < 0.02, (x, y, truth.x[-1], truth.y[-1])
+    # the LiDAR (the robot's scan op) over the live map, and the camera preview (<= 5/s)
+    page.wait_for_function("state.scan && state.scan.points.length > 100 && state.map.scans > 0")
+    page.wait_for_function("Number(document.querySelector('#preview').dataset.frames) > 0")
+    assert page.eval_on_selector("#preview", "e => e.naturalWidth") == 480
     # the markers and the camera's view are drawn from the survey and the robot's config
     hello_fov = page.evaluate("state.hello.fov")
     assert hello_fov is not None and len(hello_fov) >= 4
@@ -225,10 +227,7 @@ def test_page_shows_the_robot_where_the_simulator_has_it(
 def test_holding_w_drives_and_releasing_stops(
     browser: Any, console: Console, robot: Any, fresh: None
 ) -> None:
-    page = open_page(browser, console)
-    take_control(page)
-    page.keyboard.down("w")
-    assert wait_moving(robot), drive(robot)
+    page = driving_page(browser, console, robot)
     page.keyboard.up("w")
     assert wait_stopped(robot), drive(robot)
     assert drive(robot)["deadman"] is False  # the page's own stop did it, not the deadman
@@ -239,10 +238,7 @@ def test_holding_w_drives_and_releasing_stops(
 def test_closing_the_tab_mid_drive_stops_within_half_a_second(
     browser: Any, console: Console, robot: Any, fresh: None
 ) -> None:
-    page = open_page(browser, console)
-    take_control(page)
-    page.keyboard.down("w")
-    assert wait_moving(robot)
+    page = driving_page(browser, console, robot)
     with StallProbe() as probe:
         t0 = time.monotonic()
         page.close()
@@ -255,10 +251,7 @@ def test_closing_the_tab_mid_drive_stops_within_half_a_second(
 def test_a_page_that_goes_quiet_is_not_kept_alive_by_the_station(
     browser: Any, console: Console, robot: Any, fresh: None
 ) -> None:
-    page = open_page(browser, console)
-    take_control(page)
-    page.keyboard.down("w")
-    assert wait_moving(robot)
+    page = driving_page(browser, console, robot)
     page.evaluate("window.send = () => {}")  # as a laptop asleep: its socket open, silent
     assert wait_stopped(robot, timeout=3.0)
     page.wait_for_timeout(300)
@@ -292,6 +285,24 @@ def test_estop_latches_refuses_drive_until_released_on_purpose(
     page.keyboard.down("w")
     assert wait_moving(robot)
     page.keyboard.up("w")
+    assert wait_stopped(robot)
+    page.close()
+
+
+@needs_browser
+def test_a_pattern_runs_from_the_page_and_the_estop_ends_it(
+    browser: Any, console: Console, robot: Any, fresh: None
+) -> None:
+    page = open_page(browser, console)
+    take_control(page)
+    page.select_option("#pattern", "square")
+    page.click("#run")
+    page.wait_for_function("document.querySelector('#pattern-state').dataset.state === 'running'")
+    assert wait_moving(robot)
+    page.click("#estop")
+    page.wait_for_function(
+        "document.querySelector('#pattern-state').dataset.state === 'interrupted'"
+    )
     assert wait_stopped(robot)
     page.close()
 

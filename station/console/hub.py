@@ -101,7 +101,6 @@ class Hub:
         self.pattern_task: asyncio.Task[None] | None = None
         self.pull_task: asyncio.Task[None] | None = None
         self._tasks: list[asyncio.Task[None]] = []
-        self.preview_stats = {"served": 0, "asked": 0}
 
     # -- life -------------------------------------------------------------------------
 
@@ -179,7 +178,6 @@ class Hub:
             await asyncio.sleep(period)
             if not self.pages:
                 continue
-            self.preview_stats["asked"] += 1
             try:
                 p = await self.link.call("preview", timeout_s=2.0, max_width=PREVIEW_WIDTH)
             except RobotError as e:
@@ -192,7 +190,6 @@ class Hub:
             if p["seq"] == last_seq:
                 continue
             last_seq = p["seq"]
-            self.preview_stats["served"] += 1
             self.broadcast(
                 {
                     "type": "preview",
@@ -285,7 +282,7 @@ class Hub:
             self.relay.stopped()
             page.post({"type": "refused", "why": "estopped"})
 
-    async def _run_pattern(self, page_id: str, name: str) -> None:
+    async def _run_pattern(self, name: str) -> None:
         segments = pattern(name)
         player = SegmentPlayer(segments, loop=False)
         period = 1.0 / SEND_HZ
@@ -392,7 +389,7 @@ class Hub:
                 return
             if self.pattern_task is not None:
                 self.pattern_task.cancel()
-            self.pattern_task = asyncio.create_task(self._run_pattern(page.id, str(name)))
+            self.pattern_task = asyncio.create_task(self._run_pattern(str(name)))
         else:
             page.post({"type": "note", "level": "error", "text": f"unknown request {kind!r}"})
 
