@@ -52,6 +52,8 @@ from link import ENV, TICK, Robot, pct  # noqa: E402
 from station.console.headless import launch  # noqa: E402
 
 out = Console()
+if not out.is_terminal:
+    out = Console(width=160)  # a log file: the whole table on one line per phase
 
 
 @dataclass

@@ -22,6 +22,7 @@ from typing import Any
 import pytest
 
 from shared.session import SessionReader
+from station.console.command import parse_listen
 from station.console.headless import CHROMIUM, launch
 from station.console.livemap import PoseHistory
 from station.console.seat import Relay, Seat
@@ -55,6 +56,14 @@ def test_relay_owes_one_stop_when_the_stream_goes_quiet() -> None:
     assert not r.owes_stop(10.3)  # once, then quiet: the station never keeps it alive
     r.command(0.0, 0.0, now=11.0)
     assert not r.owes_stop(12.0)  # a zero command is not a motion
+
+
+def test_listen_address_is_checked() -> None:
+    assert parse_listen("0.0.0.0:8765") == ("0.0.0.0", 8765)
+    assert parse_listen("[::1]:0") == ("::1", 0)
+    for bad in ("8765", "localhost:8765", "127.0.0.1:", "127.0.0.1:70000", ":8765"):
+        with pytest.raises(ValueError, match="--listen"):
+            parse_listen(bad)
 
 
 def test_scans_are_drawn_at_the_pose_of_their_own_time() -> None:

@@ -85,7 +85,12 @@ async def _serve(args: argparse.Namespace, cfg: object, host: str, port: int) ->
     runner = web.AppRunner(make_app(hub, token), access_log=None)
     await runner.setup()
     site = web.TCPSite(runner, host, port)
-    await site.start()
+    try:
+        await site.start()
+    except OSError as e:  # the port is taken, or the address is not this machine's
+        await runner.cleanup()
+        await hub.close()
+        raise ValueError(f"--listen {host}:{port}: {e.strerror or e}") from None
     bound = runner.addresses[0][1] if runner.addresses else port
     shown = f"[{host}]" if ":" in host else host
     url = f"http://{shown}:{bound}/?token={token}"
