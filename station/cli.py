@@ -527,6 +527,7 @@ _LAZY_HELP = {
     "import": "read external data sets (CARMEN LiDAR logs, ROS bags)",
     "map": "occupancy-grid map from LiDAR scans and poses (map_server PGM + YAML, PNG)",
     "bridge": "a Foxglove WebSocket server: the robot's telemetry live, Teleop drives it",
+    "console": "the operator's console in a browser: map, camera, LiDAR, drive, sessions",
 }
 
 
@@ -788,6 +789,7 @@ def build_parser(only: str | None = None) -> argparse.ArgumentParser:
     from station.interop.command import add_export_parser
 
     add_export_parser(sub)
+    sub.lazy("console", "station.console.command", "add_parser")
     return p
 
 
