@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import datetime as dt
 import errno
+import logging
 import os
 import secrets
 import shutil
@@ -23,6 +24,7 @@ from typing import Any
 
 from shared import __version__, recordlog
 from shared.atomic import write_atomic
+from shared.log_index import Entry, build_index, read_bodies
 from shared.records import ENCODER_CHANNELS, Record, decode_record, encode_record
 from shared.session import (
     MANIFEST,
@@ -36,6 +38,8 @@ from shared.session import (
     validate_session_id,
     write_manifest,
 )
+
+log = logging.getLogger("robotd.recorder")
 
 #: Space held back in every recording session for its final manifest (see ``close``).
 RESERVE = ".reserve"
@@ -236,16 +240,22 @@ class RecoveryReport:
     records_kept: int
     bytes_cut: int
     durable_records_before: int
+    damage: str = ""  # the reader's one-line damage summary, when the log has damage
 
     def __str__(self) -> str:
-        return (
+        text = (
             f"recovered session {self.session_id}: kept {self.records_kept} records, "
             f"cut {self.bytes_cut} torn bytes (manifest promised {self.durable_records_before})"
         )
+        return text + (f"; log damaged: {self.damage}" if self.damage else "")
 
 
 def recover_interrupted(sessions_dir: Path) -> list[RecoveryReport]:
-    """Find sessions left 'recording' by a crash, repair them, mark them recovered."""
+    """Find sessions left 'recording' by a crash, repair them, mark them recovered.
+
+    A session that cannot be recovered (say, its log is no log at all) is logged
+    and left as it is: it never stops the daemon from starting.
+    """
     reports: list[RecoveryReport] = []
     if not sessions_dir.is_dir():
         return reports
@@ -256,31 +266,46 @@ def recover_interrupted(sessions_dir: Path) -> list[RecoveryReport]:
             continue
         if m.state != "recording":
             continue
-        log = folder / RECORDS
-        if not log.exists():
-            log.write_bytes(recordlog.MAGIC)
-        scan = recordlog.repair(log)
-        counts, last_t = _recount(log)
-        kept = counts.records
-        truth = folder / SIM_TRUTH
-        if truth.exists():
-            _cut_truth(truth, kept)
-        before = m.durable_records
-        m.state = "recovered"
-        m.stop_reason = "interrupted"
-        m.stop_ns = last_t
-        m.counts = counts
-        m.durable_records = kept
-        m.recovery = Recovery(
-            recovered_at_wall=wall_now(),
-            records_kept=kept,
-            bytes_cut=scan.torn_bytes,
-            durable_records_before=before,
-        )
-        write_manifest(folder, m)
-        (folder / RESERVE).unlink(missing_ok=True)
-        reports.append(RecoveryReport(m.id, kept, scan.torn_bytes, before))
+        try:
+            reports.append(_recover(folder, m))
+        except (OSError, ValueError) as e:
+            log.error("cannot recover session %s: %s (left as it is)", folder.name, e)
     return reports
+
+
+def _recover(folder: Path, m: Manifest) -> RecoveryReport:
+    """Cut only the torn tail (kept in records.log.cut), recount what the reader gets."""
+    log_path = folder / RECORDS
+    if not log_path.exists():
+        log_path.write_bytes(recordlog.MAGIC)
+    scan = recordlog.repair(log_path)
+    entries, damage = build_index(log_path, 0)
+    counts = _recount(log_path, entries)
+    kept = {e.seq for e in entries}
+    truth = folder / SIM_TRUTH
+    if truth.exists():
+        _cut_truth(truth, kept)
+    before = m.durable_records
+    m.state = "recovered"
+    m.stop_reason = "interrupted"
+    m.stop_ns = max((e.t_ns for e in entries), default=None)
+    m.counts = counts
+    m.durable_records = counts.records
+    cut = log_path.name + recordlog.CUT_SUFFIX if scan.torn_bytes else None
+    m.recovery = Recovery(
+        recovered_at_wall=wall_now(),
+        records_kept=counts.records,
+        bytes_cut=scan.torn_bytes,
+        durable_records_before=before,
+        cut_copy=cut,
+        damaged_bytes=damage.damaged_bytes,
+        duplicates=damage.duplicates,
+    )
+    write_manifest(folder, m)
+    (folder / RESERVE).unlink(missing_ok=True)
+    return RecoveryReport(
+        m.id, counts.records, scan.torn_bytes, before, damage.summary() if damage.any else ""
+    )
 
 
 def _make_reserve(folder: Path) -> None:
@@ -292,24 +317,25 @@ def _make_reserve(folder: Path) -> None:
         os.close(fd)
 
 
-def _recount(log: Path) -> tuple[Counts, int | None]:
-    """Counts of the records in a (repaired) log, and the time of the last one."""
-    c = Counts(bytes=log.stat().st_size)
-    last_t = None
-    for _off, body in recordlog.iter_frames(log):
+def _recount(log_path: Path, entries: list[Entry]) -> Counts:
+    """Counts of the records a reader gets from a (repaired) log."""
+    c = Counts(bytes=log_path.stat().st_size)
+    for _entry, body in read_bodies(log_path, entries):
         r = decode_record(body)
         c.records += 1
         c.late_ticks += int(r.late)
         c.frames += int(r.camera is not None)
         c.lidar_scans += len(r.lidar)
-        last_t = r.t_ns
-    return c, last_t
+    return c
 
 
-def _cut_truth(path: Path, records: int) -> None:
-    """Keep the header and the rows of kept records (seq < records); drop a torn last line."""
+def _cut_truth(path: Path, kept: set[int]) -> None:
+    """Keep the header and one row per kept record (seq in ``kept``); drop torn lines."""
     lines = path.read_bytes().split(b"\n")
     header = lines[:2]
-    rows = [ln for ln in lines[2:] if ln and ln.count(b",") == 6]
-    rows = [ln for ln in rows if int(ln.split(b",", 1)[0]) < records]
-    write_atomic(path, b"\n".join(header + rows) + b"\n")
+    rows: dict[int, bytes] = {}
+    for ln in lines[2:]:
+        head = ln.split(b",", 1)[0]
+        if ln.count(b",") == 6 and head.isdigit() and int(head) in kept:
+            rows.setdefault(int(head), ln)
+    write_atomic(path, b"\n".join(header + [rows[k] for k in sorted(rows)]) + b"\n")

@@ -133,7 +133,7 @@ def encode_record(record: Record) -> bytes:
     return _encoder.encode(record)
 
 
-def decode_record(body: bytes) -> Record:
+def decode_record(body: bytes | memoryview) -> Record:
     return _decoder.decode(body)
 
 

@@ -11,7 +11,7 @@ Layout of a session folder::
 from __future__ import annotations
 
 import re
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -19,8 +19,8 @@ from typing import Any
 import msgspec
 import numpy as np
 
-from shared import recordlog
 from shared.atomic import write_atomic
+from shared.log_index import Entry, LogDamage, build_index, read_bodies
 from shared.records import Record, decode_record
 
 MANIFEST = "manifest.json"
@@ -35,6 +35,32 @@ _ID_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,79}$")
 
 class SessionIdError(ValueError):
     pass
+
+
+class NotASessionError(ValueError):
+    """The path given as a session is not a session folder (a file, say)."""
+
+
+#: Called once per session folder whose log is damaged (``station`` prints one line);
+#: set with ``report_damage_with``.
+DamageReporter = Callable[[Path, LogDamage], None]
+_damage_reporter: DamageReporter | None = None
+_reported: set[Path] = set()
+
+
+def report_damage_with(reporter: DamageReporter | None) -> None:
+    global _damage_reporter
+    _damage_reporter = reporter
+    _reported.clear()
+
+
+def session_dir(folder: Path) -> Path:
+    """``folder`` if it is a folder; a one-line ``NotASessionError`` if not."""
+    folder = Path(folder)
+    if folder.is_dir():
+        return folder
+    what = "no such folder" if not folder.exists() else "a file, not a session folder"
+    raise NotASessionError(f"{folder}: {what}")
 
 
 def validate_session_id(session_id: str) -> str:
@@ -59,6 +85,9 @@ class Recovery(msgspec.Struct):
     records_kept: int
     bytes_cut: int
     durable_records_before: int  # what the manifest last promised was on disk
+    cut_copy: str | None = None  # the file beside the log that holds the bytes cut
+    damaged_bytes: int = 0  # bytes before the tail that are no record (left in place)
+    duplicates: int = 0  # duplicated frames (left in place; readers drop them)
 
 
 class Manifest(msgspec.Struct):
@@ -86,7 +115,7 @@ def write_manifest(folder: Path, manifest: Manifest) -> None:
 
 
 def read_manifest(folder: Path) -> Manifest:
-    path = folder / MANIFEST
+    path = session_dir(folder) / MANIFEST
     try:
         return msgspec.json.decode(path.read_bytes(), type=Manifest)
     except FileNotFoundError:
@@ -109,17 +138,44 @@ class SimTruth:
 
 
 class SessionReader:
-    """Reads a session folder: its manifest, its records, its simulation truth if any."""
+    """Reads a session folder: its manifest, its records, its simulation truth if any.
+
+    Records come one per ``seq``, in ``seq`` order, whatever damage the log has
+    (``shared.log_index``); ``damage`` says what is missing or was dropped.
+    """
 
     def __init__(self, folder: Path) -> None:
-        self.folder = Path(folder)
+        self.folder = session_dir(folder)
         self.manifest = read_manifest(self.folder)
         self.log_path = self.folder / RECORDS
-        if not self.log_path.exists():
+        if not self.log_path.is_file():
             raise FileNotFoundError(f"{self.log_path}: session has no record log")
+        self._index: tuple[list[Entry], LogDamage] | None = None
+
+    def index(self) -> list[Entry]:
+        """The records' places, by seq (the log is read once, the first time)."""
+        if self._index is None:
+            self._index = build_index(self.log_path, self.manifest.counts.records)
+            damage = self._index[1]
+            key = self.folder.resolve()
+            if damage.any and _damage_reporter is not None and key not in _reported:
+                _reported.add(key)
+                _damage_reporter(self.folder, damage)
+        return self._index[0]
+
+    @property
+    def damage(self) -> LogDamage:
+        self.index()
+        assert self._index is not None
+        return self._index[1]
+
+    def bodies(self) -> Iterator[bytes]:
+        """The records' msgpack bodies, by seq."""
+        for _entry, body in read_bodies(self.log_path, self.index()):
+            yield body
 
     def __iter__(self) -> Iterator[Record]:
-        for _offset, body in recordlog.iter_frames(self.log_path):
+        for body in self.bodies():
             yield decode_record(body)
 
     def records(self) -> list[Record]:

@@ -6,7 +6,7 @@ import argparse
 import json
 import sys
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import msgspec
 from rich.console import Console
@@ -16,6 +16,9 @@ from rich.table import Table
 from shared.keys import KeyFileError
 from shared.recordlog import LogFormatError
 from station.config import StationConfig, StationConfigError, load_station_config
+
+if TYPE_CHECKING:
+    from shared.log_index import LogDamage
 
 console = Console()
 
@@ -61,18 +64,45 @@ def connect(args: argparse.Namespace) -> Any:
 # -- commands -------------------------------------------------------------------------------
 
 
+#: ``station inspect``'s exit codes for a damaged session (2 stays "bad input").
+EXIT_RECORDS_MISSING = 4
+EXIT_DAMAGED = 5
+
+
+def _damage_exit(info: dict[str, Any]) -> int:
+    damage = info["damage"]
+    if damage is None:
+        return 0
+    return EXIT_RECORDS_MISSING if damage["missing"] else EXIT_DAMAGED
+
+
 def cmd_inspect(args: argparse.Namespace) -> int:
     from station.inspect_session import inspect_session
 
     info = inspect_session(args.session)
     if args.json:
         print(json.dumps(info, indent=2))
-        return 0
+        return _damage_exit(info)
     t = Table(title=f"session {info['id']} ({info['label']})", show_header=False)
     t.add_column("what", style="bold")
     t.add_column("value")
     t.add_row("state", f"{info['state']} ({info['stop_reason']})")
-    t.add_row("records", str(info["records"]))
+    t.add_row("records", f"{info['records']} readable (manifest {info['manifest_records']})")
+    if (d := info["damage"]) is not None:
+        ranges = ", ".join(f"{a}-{b}" for a, b in d["damaged_ranges"][:5])
+        more = len(d["damaged_ranges"]) - 5
+        t.add_row("missing", str(d["missing"]), style="red" if d["missing"] else "")
+        t.add_row(
+            "damaged bytes",
+            f"{d['damaged_bytes']} in {len(d['damaged_ranges'])} ranges"
+            + (f": {ranges}" if ranges else "")
+            + (f" and {more} more" if more > 0 else ""),
+        )
+        t.add_row("duplicates dropped", str(d["duplicates_dropped"]))
+        if d["reordered"]:
+            t.add_row("out of order", f"{d['reordered']} (read in seq order)")
+        if d["undecodable_frames"]:
+            t.add_row("not records", f"{d['undecodable_frames']} frames")
     t.add_row("duration", f"{info['duration_s']:.1f} s")
     t.add_row("rate", f"{info['rate_hz']:.2f} Hz (configured {info['configured_rate_hz']:g} Hz)")
     t.add_row("late ticks", str(info["late_ticks"]))
@@ -95,7 +125,7 @@ def cmd_inspect(args: argparse.Namespace) -> int:
         t.add_row("unhealthy", ", ".join(f"{k}: {v}" for k, v in info["unhealthy_records"].items()))
     t.add_row("simulation truth", "yes" if info["sim_truth"] else "no")
     console.print(t)
-    return 0
+    return _damage_exit(info)
 
 
 def cmd_keys(args: argparse.Namespace) -> int:
@@ -657,10 +687,16 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def _warn_damaged(folder: Path, damage: LogDamage) -> None:
+    print(f"station: warning: {folder}: damaged log: {damage.summary()}", file=sys.stderr)
+
+
 def main(argv: list[str] | None = None) -> int:
+    from shared.session import report_damage_with
     from station.client import RobotError, RobotTimeout
 
     args = build_parser().parse_args(argv)
+    report_damage_with(_warn_damaged)
     try:
         return int(args.func(args))
     except RobotError as e:

@@ -86,6 +86,8 @@ def inspect_session(folder: Path) -> dict[str, Any]:
         "frame_bytes_mean": round(frame_bytes / present["camera"]) if present["camera"] else 0,
         "unhealthy_records": health_bad,
         "log_bytes": reader.log_path.stat().st_size,
+        "manifest_records": m.counts.records,
+        "damage": reader.damage.to_json() if reader.damage.any else None,
         "sim_truth": (folder / "sim_truth.csv").exists(),
     }
     return out

@@ -31,7 +31,7 @@ def test_every_torn_tail_is_cut_and_earlier_frames_kept(tmp_path: Path) -> None:
     whole = tmp_path / "whole.log"
     _write(whole, bodies)
     data = whole.read_bytes()
-    last_start = len(data) - (8 + len(bodies[-1]))
+    last_start = len(data) - (recordlog.HEADER.size + len(bodies[-1]))
     for cut in range(last_start + 1, len(data)):
         p = tmp_path / f"t{cut}.log"
         p.write_bytes(data[:cut])
@@ -41,21 +41,22 @@ def test_every_torn_tail_is_cut_and_earlier_frames_kept(tmp_path: Path) -> None:
         assert p.stat().st_size == last_start
 
 
-def test_corrupt_crc_stops_there(tmp_path: Path) -> None:
+def test_a_corrupt_last_frame_is_the_tail_and_its_bytes_are_kept_aside(tmp_path: Path) -> None:
     p = tmp_path / "c.log"
     _write(p, [b"one", b"two", b"three"])
     data = bytearray(p.read_bytes())
     data[-1] ^= 0xFF  # flip a bit in the last body
     p.write_bytes(bytes(data))
     assert [b for _o, b in recordlog.iter_frames(p)] == [b"one", b"two"]
-    assert recordlog.repair(p).torn_bytes == 8 + 5
+    assert recordlog.repair(p).torn_bytes == recordlog.HEADER.size + 5
+    assert (tmp_path / "c.log.cut").read_bytes() == bytes(data[-(recordlog.HEADER.size + 5) :])
 
 
 def test_huge_length_is_corruption_not_an_allocation(tmp_path: Path) -> None:
     p = tmp_path / "h.log"
     _write(p, [b"ok"])
     with open(p, "ab") as f:
-        f.write(recordlog.HEADER.pack(0xFFFFFFF0, 0))
+        f.write(recordlog.HEADER.pack(recordlog.SYNC, 0xFFFFFFF0, 0, 0))
     assert recordlog.scan(p).frames == 1
 
 

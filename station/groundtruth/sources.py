@@ -20,7 +20,7 @@ import numpy.typing as npt
 
 from shared import recordlog
 from shared.records import decode_record
-from shared.session import RECORDS, read_manifest
+from shared.session import SessionReader
 from shared.survey import Survey, parse_survey
 
 U8 = npt.NDArray[np.uint8]
@@ -61,20 +61,15 @@ class SessionFrames:
     """The camera frames of a session, by record; records without a frame are skipped."""
 
     def __init__(self, folder: Path) -> None:
-        self.folder = Path(folder)
+        reader = SessionReader(folder)
+        self.folder = reader.folder
         self.name = str(folder)
-        self.manifest = read_manifest(self.folder)
-        self._log = self.folder / RECORDS
-        offsets, times, seqs = [], [], []
-        for off, body in recordlog.iter_frames(self._log):
-            r = decode_record(body)
-            if r.camera is not None:
-                offsets.append(off)
-                times.append(r.t_ns)
-                seqs.append(r.seq)
-        self.offsets = offsets
-        self.record_seq = np.asarray(seqs, dtype=np.int64)
-        self.times_ns = np.asarray(times, dtype=np.int64)
+        self.manifest = reader.manifest
+        self._log = reader.log_path
+        with_frames = [e for e in reader.index() if e.camera]
+        self.refs = [e.ref for e in with_frames]
+        self.record_seq = np.asarray([e.seq for e in with_frames], dtype=np.int64)
+        self.times_ns = np.asarray([e.t_ns for e in with_frames], dtype=np.int64)
         self._f = open(self._log, "rb")  # noqa: SIM115 (lives as long as the source)
 
     def survey(self) -> Survey:
@@ -83,9 +78,7 @@ class SessionFrames:
         return parse_survey(self.manifest.survey, f"{self.folder}/manifest.json: survey")
 
     def jpeg(self, i: int) -> bytes:
-        self._f.seek(self.offsets[i])
-        length, _crc = recordlog.HEADER.unpack(self._f.read(recordlog.HEADER.size))
-        r = decode_record(self._f.read(length))
+        r = decode_record(recordlog.read_body(self._f.fileno(), self.refs[i]))
         assert r.camera is not None
         return r.camera.data
 

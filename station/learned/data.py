@@ -29,7 +29,6 @@ import msgspec
 import numpy as np
 import numpy.typing as npt
 
-from shared import recordlog
 from shared.records import ENCODER_CHANNELS
 from shared.session import SessionReader
 from shared.trajectory import Trajectory, TrajectoryError, read_tum, wrap_angle
@@ -180,7 +179,7 @@ def _read_records(reader: SessionReader) -> tuple[IntArray, IntArray, FloatArray
     imu: list[list[float]] = []
     nan4 = [math.nan] * 4
     nan6 = [math.nan] * 6
-    for _offset, body in recordlog.iter_frames(reader.log_path):
+    for body in reader.bodies():
         try:
             r = _slim.decode(body)
         except msgspec.DecodeError as e:

@@ -100,6 +100,8 @@ def cmd_map(args: argparse.Namespace) -> int:
     else:
         log = read_carmen(src)
         scans = log.scans
+        if not scans:
+            raise ValueError(f"{src}: neither a session folder nor a CARMEN log with scans")
         if args.poses not in ("", "log"):
             poses = _log_poses(src, scans, args.poses)
         else:
