@@ -35,12 +35,14 @@ import stat
 import sys
 import tarfile
 import tempfile
+from collections.abc import Collection
 from dataclasses import dataclass
 from pathlib import Path, PurePosixPath
 from typing import Any
 
 import msgspec
 
+from shared import pulled
 from shared.atomic import fsync_dir, write_atomic
 from shared.session import MANIFEST, Manifest, SessionIdError, validate_session_id
 
@@ -210,8 +212,11 @@ def _read_manifest(path: Path, seen: os.stat_result) -> Manifest:
         raise ArchiveError(f"{path}: bad manifest: {e}") from None
 
 
-def archive_layout(folder: Path) -> ArchiveLayout:
+def archive_layout(folder: Path, only: Collection[str] | None = None) -> ArchiveLayout:
     """Lay out the archive of a session folder: every header and offset, no file data read.
+
+    ``only``: the names of the files to include (the station checks the files a
+    pull brought, not what it made beside them); default every file.
 
     The caller serves only closed sessions; a file that changes afterwards makes
     ``read`` raise ``ArchiveError`` rather than serve bytes the digest does not cover.
@@ -221,6 +226,8 @@ def archive_layout(folder: Path) -> ArchiveLayout:
     with os.scandir(folder) as it:
         for entry in it:
             if entry.name.startswith(".") or not entry.is_file(follow_symlinks=False):
+                continue
+            if only is not None and entry.name not in only:
                 continue
             found.append((os.fsencode(entry.name), entry.name, entry.stat(follow_symlinks=False)))
     found.sort()  # by the names' bytes: the same order whatever the locale
@@ -344,6 +351,8 @@ def _check_members(archive: Path, tf: tarfile.TarFile) -> tuple[str, list[tarfil
             or "\\" in m.name
             or not (m.isfile() or m.isdir())
             or (len(parts) == 1 and not m.isdir())
+            or len(parts) > 2  # a session is one flat folder: nothing inside the station's
+            or (len(parts) == 2 and not m.isfile())
         ):
             raise ArchiveError(
                 f"{archive}: unsafe member {m.name!r} (only files and folders inside {top}/)"
@@ -386,11 +395,11 @@ def verify_and_unpack(archive: Path, expected_sha256: str, dest_dir: Path) -> Pa
     """Check a downloaded session archive and unpack it to ``dest_dir/<session id>``.
 
     Nothing is unpacked unless the digest matches. The archive is extracted into a
-    temporary folder beside the destination, flushed to disk, then renamed into
-    place; an existing copy is renamed aside first and deleted only once the new
-    one is in, so ``dest_dir/<id>`` is only ever a complete, verified copy (after a
-    crash between the two renames it is missing and the old copy is still in
-    ``dest_dir/.<id>.unpack-*/old``). Returns the session folder.
+    temporary folder beside the destination and flushed to disk; a new session
+    folder is then renamed into place, and an existing one gets the archive's files
+    merged in (``shared.pulled.install``): the station's own files there
+    (``groundtruth/``, ...) stay. ``<id>/.pulled.json`` records the digest.
+    Returns the session folder.
     """
     archive = Path(archive)
     dest_dir = Path(dest_dir)
@@ -412,8 +421,6 @@ def verify_and_unpack(archive: Path, expected_sha256: str, dest_dir: Path) -> Pa
         dest_dir.mkdir(parents=True, exist_ok=True)
         target = dest_dir / session_id
         staging = Path(tempfile.mkdtemp(dir=dest_dir, prefix=f".{session_id}.unpack-"))
-        old = staging / "old"
-        moved_aside = False
         try:
             try:
                 tf.extractall(staging, members=members, filter="data")
@@ -421,16 +428,10 @@ def verify_and_unpack(archive: Path, expected_sha256: str, dest_dir: Path) -> Pa
                 raise ArchiveError(f"{archive}: cannot unpack: {e}") from None
             new = staging / session_id
             _fsync_tree(new)
-            if target.exists() or target.is_symlink():
-                os.rename(target, old)
-                moved_aside = True
-            os.rename(new, target)
-            moved_aside = False
-            fsync_dir(dest_dir)
-        except BaseException:
-            if moved_aside:
-                os.rename(old, target)
+            try:
+                pulled.install(new, target, session_id=session_id, sha256=expected, size=size)
+            except pulled.MergeError as e:
+                raise ArchiveError(str(e)) from None
+        finally:
             shutil.rmtree(staging, ignore_errors=True)
-            raise
-    shutil.rmtree(staging, ignore_errors=True)
     return target

@@ -210,6 +210,7 @@ def cmd_pull(args: argparse.Namespace) -> int:
         TransferSpeedColumn,
     )
 
+    from shared.session import validate_session_id
     from station import pull
 
     if bool(args.ids) == bool(args.all):
@@ -224,7 +225,13 @@ def cmd_pull(args: argparse.Namespace) -> int:
     results: list[pull.PullResult] = []
     with connect(args) as client:
         dest = args.dest if args.dest is not None else client.cfg.data_path
-        ids = pull.pullable_sessions(client) if args.all else list(args.ids)
+        refused: list[str] = []
+        if args.all:
+            ids, refused = pull.pullable_sessions(client)
+        else:
+            ids = [validate_session_id(i) for i in args.ids]  # a bad one: one line, exit 2
+        for line in refused:
+            print(f"station: pull: {line}: skipped", file=sys.stderr)
         if not ids and not args.json:
             err.print("pull: no closed sessions on the robot")
         bar = Progress(
@@ -252,9 +259,12 @@ def cmd_pull(args: argparse.Namespace) -> int:
                         window=window,
                         delete_remote=args.delete_remote,
                         progress=show,
+                        force=args.force,
                     )
                     results.append(r)
-                    if not args.json:
+                    if r.skipped and not args.json:
+                        print(f"skipped {sid}: already pulled and unchanged in {r.path}")
+                    elif not args.json:
                         resumed = f", resumed at {r.resumed_from / 1e6:.1f} MB" * bool(
                             r.resumed_from
                         )
@@ -272,7 +282,19 @@ def cmd_pull(args: argparse.Namespace) -> int:
         finally:
             if args.json:
                 print(pull.results_json(results))
-    return 0
+    return 1 if refused else 0
+
+
+def cmd_verify(args: argparse.Namespace) -> int:
+    """A pulled session against the digest the robot sent: exit 0 same, 1 different."""
+    from station.verify import verify_session
+
+    bad = 0
+    for folder in args.sessions:
+        v = verify_session(folder)
+        print(v.line(), file=sys.stdout if v.ok else sys.stderr)
+        bad += not v.ok
+    return 1 if bad else 0
 
 
 def cmd_drive(args: argparse.Namespace) -> int:
@@ -515,9 +537,16 @@ def build_parser() -> argparse.ArgumentParser:
         help="delete each session on the robot once its local copy is verified and unpacked",
     )
     pl.add_argument("--json", action="store_true", help="print a JSON list of the results")
+    pl.add_argument(
+        "--force", action="store_true", help="fetch sessions already pulled and unchanged again"
+    )
     pl.add_argument("--chunk-kib", type=int, help="chunk size in KiB (default 1024)")
     pl.add_argument("--window", type=int, help="chunk requests in flight (default 8)")
     pl.set_defaults(func=cmd_pull)
+
+    vf = sub.add_parser("verify", help="check pulled sessions against the robot's digest")
+    vf.add_argument("sessions", nargs="+", type=Path, metavar="SESSION_DIR")
+    vf.set_defaults(func=cmd_verify)
 
     sv = sub.add_parser("survey", help="arena survey files")
     svsub = sv.add_subparsers(dest="survey_command", required=True)
@@ -710,6 +739,8 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     except KeyboardInterrupt:
         return 130
+    finally:
+        report_damage_with(None)
 
 
 if __name__ == "__main__":

@@ -44,9 +44,11 @@ from typing import TYPE_CHECKING, Any
 
 import msgspec
 
+from shared import pulled
 from shared.archive import ArchiveError, verify_and_unpack
 from shared.atomic import write_atomic
-from shared.protocol import MAX_CHUNK_BYTES, ArchiveInfo, decode_reply
+from shared.protocol import MAX_CHUNK_BYTES, ArchiveInfo, SessionSummary, decode_reply
+from shared.session import SessionIdError, validate_session_id
 
 if TYPE_CHECKING:
     from station.client import RobotClient
@@ -87,6 +89,7 @@ class PullResult:
     deleted_remote: bool
     transfer_s: float  # from pull_open's answer to the last byte written
     verify_s: float  # verify_and_unpack (re-hash, unpack, fsync)
+    skipped: bool = False  # already pulled from an archive of this digest, files unchanged
 
     def to_json(self) -> dict[str, Any]:
         return asdict(self)
@@ -104,6 +107,7 @@ class Sidecar(msgspec.Struct, forbid_unknown_fields=True):
 
 def partial_paths(dest: Path, session_id: str) -> tuple[Path, Path]:
     """(part file, sidecar) of a download of ``session_id`` into ``dest``."""
+    validate_session_id(session_id)  # the robot's ids name files here: nothing outside dest
     folder = Path(dest) / PARTIAL_DIR
     return folder / f"{session_id}.tar.part", folder / f"{session_id}.json"
 
@@ -289,6 +293,7 @@ def pull_session(
     window: int = DEFAULT_WINDOW,
     delete_remote: bool = False,
     progress: ProgressFn | None = None,
+    force: bool = False,
 ) -> PullResult:
     """Download one session into ``dest/<id>``, resuming a part file of the same archive.
 
@@ -296,17 +301,33 @@ def pull_session(
     ``RobotTimeout`` (no reply: the part file stays, pull again to resume) or
     ``PullError`` (digest mismatch: the part files were discarded).
     With ``delete_remote``, the robot's session is deleted once the local copy is
-    verified and unpacked, never before.
+    verified and unpacked, never before. A session already pulled from an archive
+    with the robot's digest, whose pulled files are unchanged, is not fetched again
+    unless ``force`` (``skipped`` in the result).
     """
     if not 1 <= chunk_bytes <= MAX_CHUNK_BYTES:
         raise ValueError(f"chunk size must be 1 to {MAX_CHUNK_BYTES} bytes, not {chunk_bytes}")
     if window < 1:
         raise ValueError(f"window must be at least 1, not {window}")
     dest = Path(dest)
+    validate_session_id(session_id)
     info = open_archive(client, session_id)
     if info.id != session_id:
         raise PullError(f"asked for session {session_id}, the robot offers {info.id}")
     part, sidecar_path = partial_paths(dest, session_id)
+    if not force and pulled.unchanged(dest / session_id, info.sha256):
+        return PullResult(
+            id=session_id,
+            path=str(dest / session_id),
+            bytes=info.size,
+            sha256=info.sha256,
+            resumed_from=0,
+            sent_bytes=0,
+            deleted_remote=False,
+            transfer_s=0.0,
+            verify_s=0.0,
+            skipped=True,
+        )
     part.parent.mkdir(parents=True, exist_ok=True)
 
     t0 = time.monotonic()
@@ -384,10 +405,24 @@ def pull_session(
     )
 
 
-def pullable_sessions(client: RobotClient) -> list[str]:
-    """Ids of the robot's closed or recovered sessions (never the one recording)."""
+def pullable_sessions(client: RobotClient) -> tuple[list[str], list[str]]:
+    """Ids of the robot's closed or recovered sessions (never the one recording), and
+    the refusals: one line for each row that is not a session summary or whose id
+    the robot itself would not accept (``../../victim``: it would name a file outside
+    the destination)."""
     rows = client.call("session_list")
-    return [r["id"] for r in rows if r.get("state") in ("closed", "recovered")]
+    ids: list[str] = []
+    refused: list[str] = []
+    for row in rows if isinstance(rows, list) else [rows]:
+        try:
+            s = msgspec.convert(row, type=SessionSummary)
+            validate_session_id(s.id)
+        except (msgspec.ValidationError, SessionIdError) as e:
+            refused.append(f"the robot listed a bad session: {str(e)[:200]}")
+            continue
+        if s.state in ("closed", "recovered"):
+            ids.append(s.id)
+    return ids, refused
 
 
 def results_json(results: list[PullResult]) -> str:

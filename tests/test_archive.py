@@ -224,14 +224,21 @@ def test_verify_and_unpack_round_trip_and_replace(session: Path, tmp_path: Path)
     archive, digest = _write(tmp_path, "a.tar", whole(session))
     out = verify_and_unpack(archive, digest.upper(), station)
     assert out == station / SID
-    assert sorted(p.name for p in out.iterdir()) == sorted(FILES)  # no .reserve
+    assert sorted(p.name for p in out.iterdir()) == sorted([*FILES, ".pulled.json"])  # no .reserve
     for name in FILES:
         assert (out / name).read_bytes() == (session / name).read_bytes()
 
-    # A newer verified copy replaces the old one, and nothing is left beside it.
-    (out / "stale.txt").write_text("from the old copy")
+    # A newer verified copy replaces the pulled files; what the station made there stays.
+    (out / "notes.txt").write_text("made on the station")
+    (out / "groundtruth").mkdir()
+    (out / "groundtruth" / "track.csv").write_text("t,x,y\n")
+    (out / FILES[0]).write_bytes(b"damaged on the station")
     assert verify_and_unpack(archive, digest, station) == out
-    assert sorted(p.name for p in out.iterdir()) == sorted(FILES)
+    assert sorted(p.name for p in out.iterdir()) == sorted(
+        [*FILES, ".pulled.json", "notes.txt", "groundtruth"]
+    )
+    assert (out / FILES[0]).read_bytes() == (session / FILES[0]).read_bytes()
+    assert (out / "groundtruth" / "track.csv").read_text() == "t,x,y\n"
     assert sorted(p.name for p in station.iterdir()) == [SID]
 
 
