@@ -92,7 +92,9 @@ def free_port() -> int:
 class Robot:
     """robotd on loopback with fresh keys, and a station config that reaches it."""
 
-    def __init__(self, root: Path, *, insecure: bool = False) -> None:
+    def __init__(
+        self, root: Path, *, insecure: bool = False, ready_timeout_s: float = 30.0
+    ) -> None:
         self.state = root / "robot"
         self.insecure = insecure
         keys = root / "station-keys"
@@ -117,7 +119,11 @@ class Robot:
              *(["--insecure"] if insecure else [])],
             stdout=self.log, stderr=subprocess.STDOUT, env=ENV,
         )  # fmt: skip
-        self.wait_ready()
+        try:
+            self.wait_ready(ready_timeout_s)
+        except BaseException:
+            self.stop()  # never leave a robotd behind
+            raise
 
     def wait_ready(self, timeout_s: float = 30.0) -> None:
         """Until robotd answers: it must bind and load the authorized keys first."""

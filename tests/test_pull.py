@@ -21,9 +21,10 @@ import msgspec
 import pytest
 
 from shared.archive import archive_layout, archive_sha256
+from station.cli import main as station_main
 from station.client import RobotClient
 from station.pull import SIDECAR_FORMAT, Sidecar, partial_paths
-from tests.conftest import RobotLink
+from tests.conftest import RobotLink, station
 
 #: Throttles a pull (4 KiB chunks, one at a time: a few MB/s) so that a kill or a
 #: stopped robot lands mid-transfer; used only for that.
@@ -119,7 +120,7 @@ def _popen_pull(link: RobotLink, *args: str) -> subprocess.Popen[str]:
 def _kill_mid_pull(link: RobotLink, sid: str, dest: Path) -> int:
     """Start a throttled ``station pull``, SIGKILL it once 2 MB are in; the part's size."""
     part, _sidecar = partial_paths(dest, sid)
-    proc = _popen_pull(link, sid, "--dest", str(dest), *SLOW)
+    proc = _popen_pull(link, sid, "--dest", str(dest), "--force", *SLOW)
     try:
         _wait_for(lambda: _part_size(part) >= 2_000_000, "the part file to grow")
     finally:
@@ -172,14 +173,14 @@ def test_corrupt_part_file_is_caught_and_a_good_copy_survives(
         f.seek(have // 2)
         f.write(bytes([byte ^ 0xFF]))
 
-    r = _pull(link, session, "--dest", str(dest))
+    r = _pull(link, session, "--dest", str(dest), "--force")
     assert r.returncode != 0
     assert "SHA-256 mismatch" in r.stderr and "Traceback" not in r.stderr
     assert not part.exists() and not sidecar.exists()  # the next pull starts from scratch
     # the good copy is untouched: same files (same inodes, same bytes)
     assert {p.name: (p.stat().st_ino, p.read_bytes()) for p in good.iterdir()} == before
 
-    again = _result(_pull(link, session, "--dest", str(dest), "--json"))
+    again = _result(_pull(link, session, "--dest", str(dest), "--force", "--json"))
     assert again["resumed_from"] == 0 and again["sent_bytes"] == again["bytes"]
     _assert_same_session(link, session, good)
 
@@ -296,3 +297,53 @@ def test_a_second_pull_into_the_same_folder_is_refused_while_one_runs(
     r = _result(_pull(link, session, "--dest", str(dest), "--json"))  # the lock died with it
     assert r["resumed_from"] > 0
     _assert_same_session(link, session, dest / session)
+
+
+def test_a_second_pull_keeps_what_the_station_made_and_pull_all_skips_verified(
+    link: RobotLink, session: str, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    dest = tmp_path / "data"
+
+    def pull(*args: str) -> list[dict[str, Any]]:  # in this process: 4 s less per run
+        code = station_main(["pull", "--config", str(link.config), "--dest", str(dest), *args])
+        out = capsys.readouterr().out
+        assert code == 0, out
+        rows: list[dict[str, Any]] = json.loads(out)
+        return rows
+
+    def verify() -> tuple[int, str]:
+        code = station_main(["verify", str(local)])
+        out = capsys.readouterr()
+        return code, out.out + out.err
+
+    local = dest / session
+    pull(session, "--json")
+    (local / "groundtruth").mkdir()
+    (local / "groundtruth" / "groundtruth.csv").write_text("t_ns,x,y,theta\n1,0,0,0\n")
+    (local / "notes.txt").write_text("made on the station\n")
+
+    [again] = pull(session, "--force", "--json")
+    assert again["skipped"] is False and again["sent_bytes"] == again["bytes"]
+    assert (local / "groundtruth" / "groundtruth.csv").read_text().endswith("1,0,0,0\n")
+    assert (local / "notes.txt").exists()
+    assert verify()[0] == 0
+
+    # pull --all: the first fetches whatever else the robot has, the second skips them all
+    assert {r["id"]: r["skipped"] for r in pull("--all", "--json")}[session] is True
+    rows = pull("--all", "--json")
+    assert rows and all(r["skipped"] and r["sent_bytes"] == 0 for r in rows)
+
+    # a pulled file changed on the station: verify says so, and pull --all fetches it again
+    log = local / "records.log"
+    data = bytearray(log.read_bytes())
+    data[len(data) // 2] ^= 0x01
+    log.write_bytes(bytes(data))
+    code, text = verify()
+    assert code == 1 and "DIFFERS" in text
+    fetched = {r["id"]: r for r in pull("--all", "--json")}[session]
+    assert fetched["skipped"] is False and fetched["sent_bytes"] == fetched["bytes"]
+    assert verify()[0] == 0
+    assert (station("verify", str(local))).returncode == 0  # and as a process
+    assert (local / "groundtruth" / "groundtruth.csv").exists()
+    (local / "notes.txt").unlink()
+    _assert_same_session(link, session, local)

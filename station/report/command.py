@@ -10,6 +10,7 @@ from typing import Any
 from rich.console import Console
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 
+from shared.session import read_manifest
 from station.odometry.methods import METHODS, get_method
 from station.report.collect import fit_calibration, process_session
 from station.report.html import write_report, write_results
@@ -44,6 +45,8 @@ def add_parser(sub: Any) -> None:
 def cmd_process(args: argparse.Namespace) -> int:
     console = Console(stderr=True)
     sessions = list(args.sessions)
+    for folder in sessions:
+        read_manifest(folder)  # not a session folder: one line, before any output is made
     methods = list(METHODS)
     if args.methods:
         methods = [get_method(m.strip()).name for m in args.methods.split(",") if m.strip()]
