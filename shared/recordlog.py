@@ -31,11 +31,13 @@ from __future__ import annotations
 
 import contextlib
 import os
+import shutil
 import struct
 import zlib
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import BinaryIO
 
 MAGIC = b"ODOMLOG2"
 MAGIC_V1 = b"ODOMLOG1"
@@ -278,17 +280,16 @@ def repair(path: Path) -> ScanResult:
     """Cut the torn tail (everything after the last good frame) off the log in place.
 
     Nothing before the last good frame is touched, however damaged: the reader
-    skips it. What is cut is first written to ``<log>.cut`` (replacing an older
-    copy only by a longer one), so even a tail that was not torn but damaged is
-    kept. Returns what the scan found before cutting.
+    skips it. What is cut is first copied to ``<log>.cut`` and flushed to disk
+    (if that fails, say on a full disk, nothing is cut), so even a tail that was
+    damaged rather than torn is kept. Returns what the scan found before cutting.
     """
     result = scan(path)
     if not result.torn_bytes:
         return result
     with open(path, "r+b") as f:
         f.seek(result.good_bytes)
-        tail = f.read()
-        _keep_cut(path, tail)
+        _keep_cut(path, f)
         if result.good_bytes < len(MAGIC):
             # not even a whole magic: start an empty log
             f.seek(0)
@@ -301,13 +302,21 @@ def repair(path: Path) -> ScanResult:
     return result
 
 
-def _keep_cut(path: Path, tail: bytes) -> None:
-    from shared.atomic import write_atomic
+def _keep_cut(path: Path, tail: BinaryIO) -> None:
+    """Copy the rest of ``tail`` to ``<log>.cut`` in pieces (it may be large), durably."""
+    from shared.atomic import fsync_dir
 
     cut = path.with_name(path.name + CUT_SUFFIX)
-    if cut.exists() and cut.stat().st_size >= len(tail):
-        return  # an earlier, longer cut of the same log is already kept
-    write_atomic(cut, tail)
+    tmp = cut.with_name(f".{cut.name}.tmp")
+    try:
+        with open(tmp, "wb") as out:
+            shutil.copyfileobj(tail, out, _WINDOW)
+            out.flush()
+            os.fsync(out.fileno())
+        os.replace(tmp, cut)
+    finally:
+        tmp.unlink(missing_ok=True)
+    fsync_dir(path.parent)
 
 
 def _magic(path: Path) -> bytes:

@@ -72,3 +72,35 @@ def test_appending_after_reopen_continues(tmp_path: Path) -> None:
     _write(p, [b"first"])
     _write(p, [b"second"])
     assert [b for _o, b in recordlog.iter_frames(p)] == [b"first", b"second"]
+
+
+def test_an_old_format_log_is_continued_in_its_own_format(tmp_path: Path) -> None:
+    p = tmp_path / "v1.log"
+    p.write_bytes(recordlog.MAGIC_V1 + recordlog.encode_frame_v1(b"\x80old"))
+    _write(p, [b"\x80new"])
+    scan = recordlog.scan(p)
+    assert scan.version == 1 and not scan.damaged
+    assert [b for _o, b in recordlog.iter_frames(p)] == [b"\x80old", b"\x80new"]
+
+
+def test_a_log_cut_inside_its_magic_is_restarted_and_the_bytes_kept(tmp_path: Path) -> None:
+    p = tmp_path / "m.log"
+    p.write_bytes(recordlog.MAGIC[:5])
+    assert recordlog.repair(p).torn_bytes == 5
+    assert p.read_bytes() == recordlog.MAGIC
+    assert (tmp_path / "m.log.cut").read_bytes() == recordlog.MAGIC[:5]
+    assert recordlog.scan(p).frames == 0
+
+
+def test_a_damaged_frame_in_the_middle_costs_only_that_frame(tmp_path: Path) -> None:
+    p = tmp_path / "d.log"
+    bodies = [bytes([i]) * 1000 for i in range(5)]
+    _write(p, bodies)
+    data = bytearray(p.read_bytes())
+    second = recordlog.scan(p).index[1]
+    data[second.offset + 2] ^= 0x10  # the sync word itself
+    p.write_bytes(bytes(data))
+    scan = recordlog.scan(p)
+    assert [b for _o, b in recordlog.iter_frames(p)] == bodies[:1] + bodies[2:]
+    assert scan.damaged == ((second.offset, second.end),) and scan.torn_bytes == 0
+    assert recordlog.repair(p).torn_bytes == 0 and p.read_bytes() == bytes(data)  # left alone
