@@ -19,8 +19,12 @@ If the robot's archive changed, or the sidecar is missing or unreadable, the
 download starts over. The running digest is checked once the last byte is in;
 a mismatch (a corrupted part file, say) discards the part files so that the
 next pull starts from scratch. Only a verified archive is unpacked, by
-``shared.archive.verify_and_unpack``, which also never replaces a good local
-copy with anything but another verified one.
+``shared.archive.verify_and_unpack``, which merges it into an existing session
+folder: the pulled files are replaced, what the station made there stays
+(``shared.pulled``). A session already pulled from an archive with the
+robot's digest, its files unchanged since, is skipped (``force`` fetches it).
+Session ids from the robot are validated as the robot validates them before
+they name any file here.
 
 The part file is not fsync'ed while it grows: after a station crash it is a
 prefix of the archive; after a power cut it may not be, which the final digest
