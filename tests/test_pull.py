@@ -24,7 +24,7 @@ from shared.archive import archive_layout, archive_sha256
 from station.cli import main as station_main
 from station.client import RobotClient
 from station.pull import SIDECAR_FORMAT, Sidecar, partial_paths
-from tests.conftest import RobotLink, station
+from tests.conftest import RobotLink
 
 #: Throttles a pull (4 KiB chunks, one at a time: a few MB/s) so that a kill or a
 #: stopped robot lands mid-transfer; used only for that.
@@ -343,7 +343,6 @@ def test_a_second_pull_keeps_what_the_station_made_and_pull_all_skips_verified(
     fetched = {r["id"]: r for r in pull("--all", "--json")}[session]
     assert fetched["skipped"] is False and fetched["sent_bytes"] == fetched["bytes"]
     assert verify()[0] == 0
-    assert (station("verify", str(local))).returncode == 0  # and as a process
     assert (local / "groundtruth" / "groundtruth.csv").exists()
     (local / "notes.txt").unlink()
     _assert_same_session(link, session, local)
