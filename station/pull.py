@@ -307,7 +307,7 @@ def pull_session(
     With ``delete_remote``, the robot's session is deleted once the local copy is
     verified and unpacked, never before. A session already pulled from an archive
     with the robot's digest, whose pulled files are unchanged, is not fetched again
-    unless ``force`` (``skipped`` in the result).
+    unless ``force`` or ``delete_remote`` (``skipped`` in the result).
     """
     if not 1 <= chunk_bytes <= MAX_CHUNK_BYTES:
         raise ValueError(f"chunk size must be 1 to {MAX_CHUNK_BYTES} bytes, not {chunk_bytes}")
@@ -319,7 +319,9 @@ def pull_session(
     if info.id != session_id:
         raise PullError(f"asked for session {session_id}, the robot offers {info.id}")
     part, sidecar_path = partial_paths(dest, session_id)
-    if not force and pulled.unchanged(dest / session_id, info.sha256):
+    # with delete_remote it is fetched and checked again: the robot's copy goes only
+    # after a full digest check, not after a stat of the local files
+    if not (force or delete_remote) and pulled.unchanged(dest / session_id, info.sha256):
         return PullResult(
             id=session_id,
             path=str(dest / session_id),
