@@ -230,6 +230,7 @@ def main() -> None:
     ap.add_argument("--pull-every", type=float, default=5.0, metavar="MIN")
     ap.add_argument("--warmup", type=float, default=30.0, metavar="S", help="before RSS at start")
     ap.add_argument("--fuzz-depth", type=int, default=6, help="nesting of the random msgpack")
+    ap.add_argument("--fuzz-rate", type=float, default=50.0, help="messages/s (0: no fuzzing)")
     ap.add_argument("--workdir", type=Path, help="keep everything here (default: a temp dir)")
     ap.add_argument("--json", type=Path, help="also write the figures as JSON")
     args = ap.parse_args()
@@ -239,9 +240,10 @@ def main() -> None:
     robot = Robot(root, ready_timeout_s=180)  # a loaded machine starts it slowly
     stop = threading.Event()
     poller = Poller(robot, stop)
-    fuzzer = Fuzzer(robot, stop, args.fuzz_depth)
+    fuzzer = Fuzzer(robot, stop, args.fuzz_depth, args.fuzz_rate)
     baseline = bare_loop(total_s)
-    threads = [threading.Thread(target=x.run, daemon=True) for x in (poller, fuzzer)]
+    workers = (poller, fuzzer) if args.fuzz_rate > 0 else (poller,)
+    threads = [threading.Thread(target=x.run, daemon=True) for x in workers]
     segments: list[Segment] = []
     pulls: list[threading.Thread] = []
     rss: list[tuple[float, float]] = []
