@@ -93,10 +93,6 @@ class ScanResult:
         """Bytes after the last good frame: what ``repair`` cuts."""
         return self.file_bytes - self.good_bytes
 
-    @property
-    def damaged_bytes(self) -> int:
-        return sum(b - a for a, b in self.damaged)
-
 
 def encode_frame(body: bytes) -> bytes:
     head = SYNC + struct.pack("<II", len(body), zlib.crc32(body))
