@@ -11,6 +11,7 @@ from typing import TYPE_CHECKING, Any
 from shared import __version__
 
 if TYPE_CHECKING:
+    from shared.log_index import LogDamage
     from station.config import StationConfig
 
 
@@ -92,6 +93,18 @@ def connect(args: argparse.Namespace) -> Any:
 # -- commands -------------------------------------------------------------------------------
 
 
+#: ``station inspect``'s exit codes for a damaged session (2 stays "bad input").
+EXIT_RECORDS_MISSING = 4
+EXIT_DAMAGED = 5
+
+
+def _damage_exit(info: dict[str, Any]) -> int:
+    damage = info["damage"]
+    if damage is None:
+        return 0
+    return EXIT_RECORDS_MISSING if damage["missing"] else EXIT_DAMAGED
+
+
 def cmd_inspect(args: argparse.Namespace) -> int:
     from rich.table import Table
 
@@ -100,12 +113,27 @@ def cmd_inspect(args: argparse.Namespace) -> int:
     info = inspect_session(args.session)
     if args.json:
         print(json.dumps(info, indent=2))
-        return 0
+        return _damage_exit(info)
     t = Table(title=f"session {info['id']} ({info['label']})", show_header=False)
     t.add_column("what", style="bold")
     t.add_column("value")
     t.add_row("state", f"{info['state']} ({info['stop_reason']})")
-    t.add_row("records", str(info["records"]))
+    t.add_row("records", f"{info['records']} readable (manifest {info['manifest_records']})")
+    if (d := info["damage"]) is not None:
+        ranges = ", ".join(f"{a}-{b}" for a, b in d["damaged_ranges"][:5])
+        more = len(d["damaged_ranges"]) - 5
+        t.add_row("missing", str(d["missing"]), style="red" if d["missing"] else "")
+        t.add_row(
+            "damaged bytes",
+            f"{d['damaged_bytes']} in {len(d['damaged_ranges'])} ranges"
+            + (f": {ranges}" if ranges else "")
+            + (f" and {more} more" if more > 0 else ""),
+        )
+        t.add_row("duplicates dropped", str(d["duplicates_dropped"]))
+        if d["reordered"]:
+            t.add_row("out of order", f"{d['reordered']} (read in seq order)")
+        if d["undecodable_frames"]:
+            t.add_row("not records", f"{d['undecodable_frames']} frames")
     t.add_row("duration", f"{info['duration_s']:.1f} s")
     t.add_row("rate", f"{info['rate_hz']:.2f} Hz (configured {info['configured_rate_hz']:g} Hz)")
     t.add_row("late ticks", str(info["late_ticks"]))
@@ -128,7 +156,7 @@ def cmd_inspect(args: argparse.Namespace) -> int:
         t.add_row("unhealthy", ", ".join(f"{k}: {v}" for k, v in info["unhealthy_records"].items()))
     t.add_row("simulation truth", "yes" if info["sim_truth"] else "no")
     console.print(t)
-    return 0
+    return _damage_exit(info)
 
 
 def cmd_keys(args: argparse.Namespace) -> int:
@@ -232,6 +260,7 @@ def cmd_pull(args: argparse.Namespace) -> int:
         TransferSpeedColumn,
     )
 
+    from shared.session import validate_session_id
     from station import pull
 
     if bool(args.ids) == bool(args.all):
@@ -246,12 +275,16 @@ def cmd_pull(args: argparse.Namespace) -> int:
     results: list[pull.PullResult] = []
     with connect(args) as client:
         dest = args.dest if args.dest is not None else client.cfg.data_path
+        refused: list[str] = []
         if args.all:
-            ids = pull.pullable_sessions(client)
-        else:  # ids, unique prefixes or labels
+            ids, refused = pull.pullable_sessions(client)
+        else:  # ids, unique prefixes or labels, each then checked as the robot checks it
             from station.session_ids import resolve_all
 
-            ids = resolve_all(client.call("session_list"), list(args.ids))
+            listed = client.call("session_list")
+            ids = [validate_session_id(i) for i in resolve_all(listed, list(args.ids))]
+        for line in refused:
+            print(f"station: pull: {line}: skipped", file=sys.stderr)
         if not ids and not args.json:
             err.print("pull: no closed sessions on the robot")
         bar = Progress(
@@ -279,9 +312,12 @@ def cmd_pull(args: argparse.Namespace) -> int:
                         window=window,
                         delete_remote=args.delete_remote,
                         progress=show,
+                        force=args.force,
                     )
                     results.append(r)
-                    if not args.json:
+                    if r.skipped and not args.json:
+                        print(f"skipped {sid}: already pulled and unchanged in {r.path}")
+                    elif not args.json:
                         resumed = f", resumed at {r.resumed_from / 1e6:.1f} MB" * bool(
                             r.resumed_from
                         )
@@ -299,7 +335,19 @@ def cmd_pull(args: argparse.Namespace) -> int:
         finally:
             if args.json:
                 print(pull.results_json(results))
-    return 0
+    return 1 if refused else 0
+
+
+def cmd_verify(args: argparse.Namespace) -> int:
+    """A pulled session against the digest the robot sent: exit 0 same, 1 different."""
+    from station.verify import verify_session
+
+    bad = 0
+    for folder in args.sessions:
+        v = verify_session(folder)
+        print(v.line(), file=sys.stdout if v.ok else sys.stderr)
+        bad += not v.ok
+    return 1 if bad else 0
 
 
 def cmd_drive(args: argparse.Namespace) -> int:
@@ -604,9 +652,16 @@ def build_parser(only: str | None = None) -> argparse.ArgumentParser:
         help="delete each session on the robot once its local copy is verified and unpacked",
     )
     pl.add_argument("--json", action="store_true", help="print a JSON list of the results")
+    pl.add_argument(
+        "--force", action="store_true", help="fetch sessions already pulled and unchanged again"
+    )
     pl.add_argument("--chunk-kib", type=int, help="chunk size in KiB (default 1024)")
     pl.add_argument("--window", type=int, help="chunk requests in flight (default 8)")
     pl.set_defaults(func=cmd_pull)
+
+    vf = sub.add_parser("verify", help="check pulled sessions against the robot's digest")
+    vf.add_argument("sessions", nargs="+", type=Path, metavar="SESSION_DIR")
+    vf.set_defaults(func=cmd_verify)
 
     sv = sub.add_parser("survey", help="arena survey files")
     svsub = sv.add_subparsers(dest="survey_command", required=True)
@@ -793,13 +848,19 @@ def build_parser(only: str | None = None) -> argparse.ArgumentParser:
     return p
 
 
+def _warn_damaged(folder: Path, damage: LogDamage) -> None:
+    print(f"station: warning: {folder}: damaged log: {damage.summary()}", file=sys.stderr)
+
+
 def main(argv: list[str] | None = None) -> int:
     args = build_parser(_command_of(argv)).parse_args(argv)
     from shared.keys import KeyFileError
     from shared.recordlog import LogFormatError
+    from shared.session import report_damage_with
     from station.client import RobotError, RobotTimeout
     from station.config import StationConfigError
 
+    report_damage_with(_warn_damaged)
     try:
         return int(args.func(args))
     except RobotError as e:
@@ -813,6 +874,8 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     except KeyboardInterrupt:
         return 130
+    finally:
+        report_damage_with(None)
 
 
 if __name__ == "__main__":

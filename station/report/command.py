@@ -11,6 +11,7 @@ from rich.console import Console
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 from rich.table import Table
 
+from shared.session import read_manifest
 from station.odometry.methods import METHODS, get_method
 from station.report.collect import fit_calibration, process_session, summary_row
 from station.report.html import write_report, write_results
@@ -47,6 +48,8 @@ def add_parser(sub: Any) -> None:
 def cmd_process(args: argparse.Namespace) -> int:
     console = Console(stderr=True)
     sessions = list(args.sessions)
+    for folder in sessions:
+        read_manifest(folder)  # not a session folder: one line, before any output is made
     methods = list(METHODS)
     if args.methods:
         methods = [get_method(m.strip()).name for m in args.methods.split(",") if m.strip()]
