@@ -3,7 +3,13 @@
 Commands (linear m/s, angular rad/s) are clamped to the speed limits, ramped
 by the acceleration limits, mixed into track speeds and sent to the motors.
 No fresh command for ``deadman_s`` means stop, at once (no ramp): a robot whose
-station has died must not coast. An e-stop latches until ``release``.
+station has died must not coast. After a deadman stop, motion resumes only on
+a new command sequence: drive commands are refused (``DeadmanStopped``) until
+a stop (or a zero drive) comes first, so a station that froze and woke up
+again cannot restart the motors from its stale key state. An e-stop latches
+until ``release``. With ``max_track_speed``, a (linear, angular) pair whose
+mix would drive a track faster is scaled down along its own curvature, so the
+limit holds at every corner of the (linear, angular) envelope.
 
 The arbiter is stepped by whoever owns the time: the daemon's asyncio loop
 (``next_deadline`` says when it must be woken, so the deadman fires on time
@@ -27,6 +33,10 @@ class EStopped(RuntimeError):
     pass
 
 
+class DeadmanStopped(RuntimeError):
+    """A drive command after a deadman stop, before the stop that starts a new sequence."""
+
+
 @dataclass
 class _Cmd:
     linear: float = 0.0
@@ -44,9 +54,17 @@ def _approach(current: float, target: float, max_step: float) -> float:
 
 
 class DriveArbiter:
-    def __init__(self, cfg: DriveConfig, motors: Motors, now_ns: int) -> None:
+    def __init__(
+        self,
+        cfg: DriveConfig,
+        motors: Motors,
+        now_ns: int,
+        *,
+        max_track_speed: float | None = None,
+    ) -> None:
         self.cfg = cfg
         self.motors = motors
+        self.max_track_speed = max_track_speed
         self._period_ns = round(1e9 / cfg.update_hz)
         self._deadman_ns = round(cfg.deadman_s * 1e9)
         self._requested = _Cmd()
@@ -59,6 +77,7 @@ class DriveArbiter:
         self.estopped = False
         self.deadman_tripped = False
         self.deadman_trips = 0
+        self.rearm_needed = False
         self.motors.neutral()
 
     # -- inputs ---------------------------------------------------------------
@@ -67,16 +86,23 @@ class DriveArbiter:
         """A drive command; applied at once (no waiting for the next update)."""
         if self.estopped:
             raise EStopped("e-stop is latched: release it first")
+        if linear == 0.0 and angular == 0.0:
+            self.rearm_needed = False
+        elif self.rearm_needed:
+            raise DeadmanStopped(
+                "the deadman stopped the robot: send a stop, then drive again (a fresh key press)"
+            )
         self._requested = _Cmd(linear, angular)
-        self._target = _Cmd(
-            _clamp(linear, self.cfg.max_linear), _clamp(angular, self.cfg.max_angular)
+        self._target = self._within_tracks(
+            _Cmd(_clamp(linear, self.cfg.max_linear), _clamp(angular, self.cfg.max_angular))
         )
         self._last_cmd_ns = now_ns
         self.deadman_tripped = False
         self.update(now_ns)
 
     def stop(self, now_ns: int) -> None:
-        """Ramp down to standstill (a normal stop)."""
+        """Ramp down to standstill (a normal stop); it also starts a new command sequence."""
+        self.rearm_needed = False
         self._requested = _Cmd()
         self._target = _Cmd()
         self._last_cmd_ns = now_ns
@@ -115,17 +141,31 @@ class DriveArbiter:
         ):
             self.deadman_tripped = True
             self.deadman_trips += 1
+            self.rearm_needed = True
             self._halt(now_ns)
             return
         dt = max(0.0, (now_ns - self._last_update_ns) / 1e9)
         self._last_update_ns = now_ns
         c = self.cfg
-        self._current = _Cmd(
-            _approach(self._current.linear, self._target.linear, c.max_linear_accel * dt),
-            _approach(self._current.angular, self._target.angular, c.max_angular_accel * dt),
+        # each axis ramps on its own, so a point between two safe ones may not be safe
+        self._current = self._within_tracks(
+            _Cmd(
+                _approach(self._current.linear, self._target.linear, c.max_linear_accel * dt),
+                _approach(self._current.angular, self._target.angular, c.max_angular_accel * dt),
+            )
         )
         half = 0.5 * c.track_width * self._current.angular
         self._set(self._current.linear - half, self._current.linear + half, now_ns)
+
+    def _within_tracks(self, cmd: _Cmd) -> _Cmd:
+        """``cmd`` scaled down (same curvature) so that neither track exceeds its limit."""
+        if self.max_track_speed is None:
+            return cmd
+        fastest = abs(cmd.linear) + 0.5 * self.cfg.track_width * abs(cmd.angular)
+        if fastest <= self.max_track_speed:
+            return cmd
+        k = self.max_track_speed / fastest
+        return _Cmd(cmd.linear * k, cmd.angular * k)
 
     def _halt(self, now_ns: int) -> None:
         self._requested = _Cmd()

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import contextlib
 import logging
 import sys
 from pathlib import Path
@@ -57,6 +58,16 @@ def _add_drive_args(p: argparse.ArgumentParser) -> None:
     g.add_argument("--drive-script", type=Path, help="drive a script of segments (TOML)")
 
 
+def raise_fd_limit() -> None:
+    """Soft file-descriptor limit up to the hard one (systemd's unit sets LimitNOFILE)."""
+    import resource
+
+    soft, hard = resource.getrlimit(resource.RLIMIT_NOFILE)
+    if soft != hard:
+        with contextlib.suppress(ValueError, OSError):
+            resource.setrlimit(resource.RLIMIT_NOFILE, (hard, hard))
+
+
 def cmd_run(args: argparse.Namespace) -> int:
     from robot.clock import MonotonicClock
     from robot.daemon import Daemon
@@ -64,6 +75,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     from robot.rig import build_rig
 
     cfg = _config(args)
+    raise_fd_limit()
     rig = build_rig(cfg, MonotonicClock())
     daemon = Daemon(cfg, rig)
     drive = make_drive_source(
@@ -86,7 +98,8 @@ def cmd_run(args: argparse.Namespace) -> int:
 
 
 def cmd_keys(args: argparse.Namespace) -> int:
-    from shared.keys import init_keys, load_public
+    from shared.atomic import write_atomic
+    from shared.keys import fingerprint, holds_secret, init_keys, load_public, public_key_file
 
     cfg = _config(args)
     if args.keys_command == "init":
@@ -96,11 +109,19 @@ def cmd_keys(args: argparse.Namespace) -> int:
         print("authorize a station with: robotd keys authorize STATION.key")
     elif args.keys_command == "authorize":
         key = load_public(args.key)  # refuses anything that is not a key file
-        cfg.authorized_keys_dir.mkdir(parents=True, exist_ok=True)
+        if holds_secret(args.key):
+            raise KeyFileError(
+                f"{args.key}: holds a SECRET key; authorize the station's public .key file "
+                "(the secret never leaves the station)"
+            )
         name = args.name or args.key.name
-        dest = cfg.authorized_keys_dir / (name if name.endswith(".key") else f"{name}.key")
-        dest.write_text(args.key.read_text())
-        print(f"authorized {key.decode()} as {dest}")
+        name = name if name.endswith(".key") else f"{name}.key"
+        if Path(name).name != name or name.startswith(".") or "\x00" in name:
+            raise KeyFileError(f"--name {name!r}: must be a plain file name (no folders, no dot)")
+        cfg.authorized_keys_dir.mkdir(parents=True, exist_ok=True)
+        dest = cfg.authorized_keys_dir / name
+        write_atomic(dest, public_key_file(key))
+        print(f"authorized {key.decode()} ({fingerprint(key)}) as {dest}")
     else:
         print(load_public(cfg.keys_dir / "robot.key").decode())
     return 0

@@ -32,6 +32,7 @@ class SessionConfig(_Strict):
     min_free_mb: NonNeg = 200.0  # a session will not start below this much free disk
     stop_free_mb: NonNeg = 20.0  # a running session is closed when free disk falls below this
     late_fraction: Annotated[float, msgspec.Meta(gt=0, lt=1)] = 0.5  # of a period
+    group_readable: bool = False  # session data 0750/0640 (the daemon's group) instead of 0700/0600
 
 
 class DriveConfig(_Strict):
@@ -187,6 +188,7 @@ class ServerConfig(_Strict):
     keys_dir: str = ""  # the robot's key pair; empty: <state_dir>/keys
     authorized_keys_dir: str = ""  # station public keys; empty: <state_dir>/authorized_keys
     heartbeat_s: Annotated[float, msgspec.Meta(gt=0, le=60)] = 1.0
+    max_peers: Annotated[int, msgspec.Meta(ge=1, le=10_000)] = 64  # connections per socket
 
 
 class Config(_Strict):

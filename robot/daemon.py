@@ -15,8 +15,11 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import logging
+import os
+import shutil
 import signal
 import time
+import unicodedata
 from collections.abc import Callable, Coroutine
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
@@ -38,6 +41,8 @@ from robot.recorder import (
 from robot.rig import Rig
 from robot.sampler import Sampler
 from robot.sdnotify import Notifier
+from shared.atomic import write_atomic
+from shared.session import write_manifest
 
 log = logging.getLogger("robotd")
 
@@ -46,6 +51,17 @@ COMMAND_PERIOD_S = 0.05
 STREAM_WAIT_S = 0.02
 #: Ticks fall this long after the camera delivers a frame (see ``_first_tick``).
 PHASE_MARGIN_NS = 3_000_000
+#: In the state dir while the e-stop is latched: a restart (even after kill -9) keeps it.
+ESTOP_FILE = "estop-latched"
+#: A failed durability step is retried this often (and reported while it fails).
+SYNC_RETRY_S = 0.5
+#: How often closing a session retries its final manifest before giving up (with SYNC_RETRY_S).
+CLOSE_RETRIES = 20
+
+
+def ascii_slug(label: str) -> str:
+    """The label's ASCII letters for the session id ("café" -> "cafe"); the label stays as given."""
+    return unicodedata.normalize("NFKD", label).encode("ascii", "ignore").decode()
 
 
 async def sleep_until_ns(t_ns: int) -> None:
@@ -65,9 +81,24 @@ class Daemon:
         self.cfg = cfg
         self.rig = rig
         self.clock = MonotonicClock()
+        # session data is private unless the config opens it to the group
+        os.umask(0o027 if cfg.session.group_readable else 0o077)
         self.sessions_dir = Path(cfg.state_dir) / "sessions"
         self.sessions_dir.mkdir(parents=True, exist_ok=True)
-        self.arbiter = DriveArbiter(cfg.drive, rig.motors, self.clock.now_ns())
+        self.sessions_dir.chmod(0o750 if cfg.session.group_readable else 0o700)
+        self.arbiter = DriveArbiter(
+            cfg.drive,
+            rig.motors,
+            self.clock.now_ns(),
+            max_track_speed=cfg.devices.motors.max_track_speed,
+        )
+        self._estop_file = Path(cfg.state_dir) / ESTOP_FILE
+        if self._estop_file.exists():
+            self.arbiter.estop(self.clock.now_ns())
+            log.warning("the e-stop is still latched (%s): release it to drive", self._estop_file)
+        #: why the daemon cannot do its job (e.g. the control link cannot be served);
+        #: while set, the systemd watchdog is no longer fed, so systemd restarts the daemon
+        self.fault = ""
         self.notifier = Notifier()
         self._io = ThreadPoolExecutor(max_workers=1, thread_name_prefix="disk")
         self._grab = ThreadPoolExecutor(max_workers=1, thread_name_prefix="camera")
@@ -76,6 +107,7 @@ class Daemon:
         self.recorder: SessionRecorder | None = None
         self._session_task: asyncio.Task[None] | None = None
         self._stop = asyncio.Event()
+        self._exit_code = 0
         self.stats = SessionStats()
         self.last_error = ""
         # One sampler for the daemon's life: while idle the monitor drains it,
@@ -93,12 +125,11 @@ class Daemon:
         self.live_pose: LivePose | None = None
         if rig.camera is not None and cfg.devices.camera.live_pose:
             self.live_pose = LivePose(rig.survey)
-        self._pose = ThreadPoolExecutor(max_workers=1, thread_name_prefix="pose")
 
     def _feed_pose(self, frame: Frame) -> None:
-        """Hand a frame to the live pose without waiting (a busy pose thread skips it)."""
+        """Hand a frame to the live pose without waiting (its mailbox holds the newest one)."""
         if self.live_pose is not None:
-            self._pose.submit(self.live_pose.feed, frame)
+            self.live_pose.submit(frame)
 
     @property
     def recording(self) -> bool:
@@ -113,9 +144,23 @@ class Daemon:
     def start_session(self, label: str) -> str:
         if self.recorder is not None and not self.recorder.closed:
             raise SessionError(f"session {self.recorder.manifest.id} is already recording")
+        folder = self.sessions_dir / new_session_id(ascii_slug(label))
+        try:
+            recorder = self._create_recorder(folder, label)
+        except BaseException:
+            # a brand-new folder (the id is unique) holds nothing worth keeping
+            shutil.rmtree(folder, ignore_errors=True)
+            raise
+        self.recorder = recorder
+        self.stats = SessionStats()
+        self._session_task = asyncio.get_running_loop().create_task(self._session_loop(recorder))
+        log.info("session %s started", recorder.manifest.id)
+        return recorder.manifest.id
+
+    def _create_recorder(self, folder: Path, label: str) -> SessionRecorder:
         cfg = self.cfg
-        recorder = SessionRecorder.create(
-            self.sessions_dir / new_session_id(label),
+        return SessionRecorder.create(
+            folder,
             label=label,
             start_ns=self.clock.now_ns(),
             rate_hz=cfg.session.rate_hz,
@@ -130,11 +175,6 @@ class Daemon:
             truth=self.rig.truth if self.rig.world is not None else None,
             auto_sync=False,
         )
-        self.recorder = recorder
-        self.stats = SessionStats()
-        self._session_task = asyncio.get_running_loop().create_task(self._session_loop(recorder))
-        log.info("session %s started", recorder.manifest.id)
-        return recorder.manifest.id
 
     async def stop_session(self, reason: str = "requested") -> str | None:
         task, recorder = self._session_task, self.recorder
@@ -145,7 +185,11 @@ class Daemon:
             await task
         self._session_task = None
         loop = asyncio.get_running_loop()
-        await loop.run_in_executor(self._io, recorder.close, reason, self.clock.now_ns())
+        try:
+            await loop.run_in_executor(self._io, recorder.close, reason, self.clock.now_ns())
+        except OSError as e:  # e.g. EMFILE: the log is closed, the final manifest must follow
+            log.error("closing session %s: %s (retrying the manifest)", recorder.manifest.id, e)
+            await self._retry_manifest(recorder)
         log.info(
             "session %s closed (%s): %d records",
             recorder.manifest.id,
@@ -153,6 +197,20 @@ class Daemon:
             recorder.counts.records,
         )
         return recorder.manifest.id
+
+    async def _retry_manifest(self, recorder: SessionRecorder) -> None:
+        """Write a closed recorder's final manifest, retrying for a while (then raise)."""
+        loop = asyncio.get_running_loop()
+        for attempt in range(CLOSE_RETRIES):
+            await asyncio.sleep(SYNC_RETRY_S)
+            try:
+                await loop.run_in_executor(
+                    self._io, write_manifest, recorder.folder, recorder.manifest
+                )
+                return
+            except OSError:
+                if attempt == CLOSE_RETRIES - 1:
+                    raise
 
     async def _session_loop(self, recorder: SessionRecorder) -> None:
         sampler = self.sampler
@@ -271,11 +329,34 @@ class Daemon:
     async def _sync_loop(self, recorder: SessionRecorder) -> None:
         """fdatasync on its own thread and schedule, so a slow disk never delays a tick."""
         loop = asyncio.get_running_loop()
+        delay = self.cfg.session.durable_interval_s
+        failing = False
         while not recorder.closed:
-            await asyncio.sleep(self.cfg.session.durable_interval_s)
-            await loop.run_in_executor(self._sync, recorder.sync)
+            await asyncio.sleep(delay)
+            try:
+                await loop.run_in_executor(self._sync, recorder.sync)
+            except OSError as e:  # e.g. EMFILE: report it and try again soon, never give up
+                if not failing:
+                    log.error("durability step failed (retrying every %g s): %s", SYNC_RETRY_S, e)
+                failing, delay = True, SYNC_RETRY_S
+                self.last_error = f"durability step failing: {e}"
+                continue
+            if failing:
+                log.warning("durability step works again")
+                self.last_error = ""
+            failing, delay = False, self.cfg.session.durable_interval_s
 
     # -- drive ------------------------------------------------------------------------
+
+    def latch_estop(self) -> None:
+        """The operator's e-stop: latched now and across restarts until ``release_estop``."""
+        self.arbiter.estop(self.clock.now_ns())
+        stamp = time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())
+        write_atomic(self._estop_file, f"latched by the station at {stamp}\n".encode())
+
+    def release_estop(self) -> None:
+        self._estop_file.unlink(missing_ok=True)
+        self.arbiter.release(self.clock.now_ns())
 
     def drive(self, linear: float, angular: float) -> None:
         now = self.clock.now_ns()
@@ -329,13 +410,26 @@ class Daemon:
                 self.arbiter.stop(self.clock.now_ns())
                 return
             if not self.arbiter.estopped:
+                if self.arbiter.rearm_needed:  # the robot drives itself: a stall, not a station
+                    self.arbiter.stop(self.clock.now_ns())
                 self.arbiter.command(cmd[0], cmd[1], self.clock.now_ns())
             await asyncio.sleep(COMMAND_PERIOD_S)
 
     async def _watchdog(self, interval: float) -> None:
         while True:
-            self.notifier.watchdog()
+            if not self.fault:  # a daemon that cannot do its job is left for systemd to restart
+                self.notifier.watchdog()
             await asyncio.sleep(interval)
+
+    def set_fault(self, why: str) -> None:
+        """The daemon cannot do its job: stop feeding the watchdog (or, without one, stop)."""
+        self.fault = why
+        if self.notifier.watchdog_interval_s:
+            log.critical("%s: no longer feeding the watchdog, so systemd restarts robotd", why)
+        else:
+            log.critical("%s: stopping (no watchdog to restart robotd)", why)
+            self._exit_code = 1
+            self.request_stop()
 
     def request_stop(self) -> None:
         self._stop.set()
@@ -380,5 +474,6 @@ class Daemon:
             self._io.shutdown(wait=True)
             self._grab.shutdown(wait=True)
             self._sync.shutdown(wait=True)
-            self._pose.shutdown(wait=True, cancel_futures=True)
-        return 0
+            if self.live_pose is not None:
+                self.live_pose.close()
+        return self._exit_code

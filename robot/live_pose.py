@@ -5,6 +5,11 @@ camera's intrinsics are estimated, so the pose is good to a few millimetres,
 plenty to drive by), then finds the robot's marker near its last position in
 each frame. It also watches the paper's two collection rules: keep the robot
 away from the edge of the camera's view, and keep its marker in sight.
+
+Frames reach it through a one-slot mailbox (``submit``): a newer frame
+replaces one not yet taken, so when the pose takes longer than a camera
+period (a Pi at 30 Hz) frames are skipped, memory stays at one frame, and the
+pose shown is always of the newest frame the worker could take.
 """
 
 from __future__ import annotations
@@ -43,18 +48,48 @@ class LivePose:
         self.latest: PoseTelemetry | None = None
         self._seen: _Seen | None = None
         self._last_frame_ns: int | None = None
-        self._busy = threading.Lock()
+        self._slot: Frame | None = None
+        self._cond = threading.Condition()
+        self._closed = False
+        self.replaced = 0  # frames replaced in the mailbox before the worker took them
+        self._worker: threading.Thread | None = None
+
+    def submit(self, frame: Frame) -> None:
+        """Put a frame in the mailbox without waiting; it replaces one not yet taken."""
+        with self._cond:
+            if self._worker is None and not self._closed:
+                self._worker = threading.Thread(target=self._run, name="pose", daemon=True)
+                self._worker.start()
+            if self._slot is not None:
+                self.replaced += 1
+            self._slot = frame
+            self._cond.notify()
+
+    def close(self) -> None:
+        with self._cond:
+            self._closed = True
+            self._slot = None
+            self._cond.notify()
+        if self._worker is not None:
+            self._worker.join()
+
+    def _run(self) -> None:
+        while True:
+            with self._cond:
+                while self._slot is None and not self._closed:
+                    self._cond.wait()
+                if self._closed:
+                    return
+                frame, self._slot = self._slot, None
+            assert frame is not None
+            self.feed(frame)
 
     def feed(self, frame: Frame) -> None:
-        """Process one frame (in a worker thread); a frame that arrives while busy is skipped."""
-        if not self._busy.acquire(blocking=False):
-            return
+        """Process one frame now, in the caller's thread."""
         try:
             self._feed(frame)
         except Exception as e:  # live pose is a help for the driver, never a reason to stop
             log.warning("live pose: %s", e)
-        finally:
-            self._busy.release()
 
     def _feed(self, frame: Frame) -> None:
         gray = decode_gray(frame.jpeg)

@@ -3,16 +3,27 @@
 ROUTER for requests (several stations, several requests in flight each), PUB
 for telemetry. Both are CurveZMQ servers unless ``--insecure``: pyzmq's
 authenticator admits only station public keys found in the authorized-keys
-folder (re-read when it changes), so a station without an authorized key gets
-no reply and no telemetry. Every request is decoded and validated against its
-schema before anything acts on it; whatever a peer sends, it gets an error
-reply or is dropped, and the daemon stays up.
+folder (``robot.authorized_keys``, re-read every ``AUTH_RELOAD_S``), so a
+station without an authorized key gets no reply and no telemetry; when a key
+is removed, both sockets are re-created, which cuts every connection (the
+authorized stations reconnect at once, the revoked one cannot). Each socket
+holds at most ``server.max_peers`` connections (``robot.peer_limit``).
+
+Every request is bounded (shared.msgpack_bounds), decoded and validated
+against its schema before anything acts on it; whatever a peer sends, it gets
+an error reply or is dropped, and the daemon stays up. Should the serving
+loop fail anyway, the failure is logged and the sockets re-created; if that
+keeps failing, the daemon is put in fault (the systemd watchdog is no longer
+fed, so systemd restarts it and it recovers the session).
 """
 
 from __future__ import annotations
 
 import asyncio
+import errno
 import logging
+import time
+from collections import deque
 from collections.abc import Awaitable, Callable
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
@@ -24,8 +35,10 @@ import zmq.asyncio
 from zmq.auth.asyncio import AsyncioAuthenticator
 
 from robot import session_store
-from robot.arbiter import EStopped
+from robot.arbiter import DeadmanStopped, EStopped
+from robot.authorized_keys import AuthorizedKeys
 from robot.config import config_to_dict
+from robot.peer_limit import PeerLimit
 from robot.recorder import DiskFull, SessionError
 from robot.telemetry import build_telemetry, drive_telemetry
 from shared import archive
@@ -44,7 +57,7 @@ from shared.protocol import (
     ok_reply,
     parse_args,
 )
-from shared.session import read_manifest
+from shared.session import SessionIdError, read_manifest
 
 if TYPE_CHECKING:
     from robot.daemon import Daemon
@@ -55,6 +68,11 @@ log = logging.getLogger("robotd.server")
 #: behind a slow request); everything else runs as its own task.
 INLINE_OPS = {"status", "drive", "stop", "estop", "release", "config", "session_list"}
 AUTH_RELOAD_S = 2.0
+#: Unauthenticated connections must finish their handshake within this (ZeroMQ's default: 30 s).
+HANDSHAKE_S = 5.0
+#: More serving-loop failures than this within FAILURE_WINDOW_S: the daemon goes in fault.
+MAX_FAILURES = 5
+FAILURE_WINDOW_S = 60.0
 
 
 def robot_keys(daemon: Daemon) -> tuple[bytes, bytes]:
@@ -64,12 +82,6 @@ def robot_keys(daemon: Daemon) -> tuple[bytes, bytes]:
         init_keys(daemon.cfg.keys_dir, "robot")
         log.warning("created the robot's key pair in %s", daemon.cfg.keys_dir)
     return load_secret(secret)
-
-
-def _keys_signature(folder: Path) -> tuple[tuple[str, float], ...]:
-    if not folder.is_dir():
-        return ()
-    return tuple(sorted((p.name, p.stat().st_mtime) for p in folder.glob("*.key")))
 
 
 class ControlServer:
@@ -96,6 +108,8 @@ class ControlServer:
             "pull_chunk": self._pull_chunk,
         }
         self._telemetry_seq = 0
+        self._rebind = asyncio.Event()
+        self.limits: list[PeerLimit] = []
 
     # -- sockets ---------------------------------------------------------------------
 
@@ -104,7 +118,7 @@ class ControlServer:
         sock.curve_publickey = public
         sock.curve_secretkey = secret
 
-    def _sockets(self) -> tuple[zmq.asyncio.Socket, zmq.asyncio.Socket]:
+    async def _sockets(self) -> tuple[zmq.asyncio.Socket, zmq.asyncio.Socket]:
         srv = self.daemon.cfg.server
         router = self.ctx.socket(zmq.ROUTER)
         pub = self.ctx.socket(zmq.PUB)
@@ -115,6 +129,7 @@ class ControlServer:
         ivl = round(srv.heartbeat_s * 1000)
         for sock in (router, pub):
             sock.setsockopt(zmq.LINGER, 0)
+            sock.setsockopt(zmq.HANDSHAKE_IVL, round(HANDSHAKE_S * 1000))
             sock.setsockopt(zmq.HEARTBEAT_IVL, ivl)
             sock.setsockopt(zmq.HEARTBEAT_TIMEOUT, 3 * ivl)
             sock.setsockopt(zmq.HEARTBEAT_TTL, 3 * ivl)
@@ -124,35 +139,76 @@ class ControlServer:
         router.setsockopt(zmq.SNDHWM, 64)
         pub.setsockopt(zmq.SNDHWM, 16)
         pub.setsockopt(zmq.MAXMSGSIZE, 1024)  # subscribers send only subscriptions
-        router.bind(f"tcp://{srv.bind}:{srv.control_port}")
-        pub.bind(f"tcp://{srv.bind}:{srv.telemetry_port}")
+        try:
+            self.limits = [
+                PeerLimit(router, "control", srv.control_port, srv.max_peers),
+                PeerLimit(pub, "telemetry", srv.telemetry_port, srv.max_peers),
+            ]
+            await _bind(router, f"tcp://{srv.bind}:{srv.control_port}")
+            await _bind(pub, f"tcp://{srv.bind}:{srv.telemetry_port}")
+        except BaseException:
+            self._close_sockets(router, pub)
+            raise
         return router, pub
 
-    async def _auth_loop(self, auth: AsyncioAuthenticator) -> None:
-        folder = self.daemon.cfg.authorized_keys_dir
-        seen: tuple[tuple[str, float], ...] | None = None
+    def _close_sockets(self, *socks: zmq.asyncio.Socket) -> None:
+        for lim in self.limits:
+            lim.close()
+        self.limits = []
+        for sock in socks:
+            sock.close(0)
+
+    async def _auth_loop(self, keys: AuthorizedKeys) -> None:
         while True:
-            sig = _keys_signature(folder)
-            if sig != seen:
-                auth.configure_curve(domain="*", location=str(folder))
-                if not sig:
-                    log.warning("no authorized station keys in %s: nobody can connect", folder)
-                else:
-                    log.info("%d authorized station key(s) in %s", len(sig), folder)
-                seen = sig
+            if keys.reload():  # a key was revoked: cut every connection, it cannot come back
+                log.warning("re-creating the control sockets to cut the revoked key's connections")
+                self._rebind.set()
             await asyncio.sleep(AUTH_RELOAD_S)
 
     async def serve(self) -> None:
         auth: AsyncioAuthenticator | None = None
-        tasks: list[asyncio.Task[None]] = []
+        auth_task: asyncio.Task[None] | None = None
         if self.insecure:
             log.warning("--insecure: the control link is NOT encrypted or authenticated")
         else:
             self.daemon.cfg.authorized_keys_dir.mkdir(parents=True, exist_ok=True)
+            keys = AuthorizedKeys(self.daemon.cfg.authorized_keys_dir)
+            keys.reload()
             auth = AsyncioAuthenticator(self.ctx)
             auth.start()
-            tasks.append(asyncio.create_task(self._auth_loop(auth)))
-        router, pub = self._sockets()
+            auth.configure_curve_callback(domain="*", credentials_provider=keys)
+            auth_task = asyncio.create_task(self._auth_loop(keys))
+        failures: deque[float] = deque()
+        try:
+            while True:
+                try:
+                    await self._serve_once()
+                    continue  # asked to re-create the sockets (a key was revoked)
+                except Exception:
+                    log.exception("the control link failed; re-creating its sockets")
+                now = time.monotonic()
+                failures.append(now)
+                while failures and now - failures[0] > FAILURE_WINDOW_S:
+                    failures.popleft()
+                if len(failures) > MAX_FAILURES:
+                    self.daemon.set_fault(
+                        f"the control link failed {len(failures)} times in {FAILURE_WINDOW_S:g} s"
+                    )
+                    return
+                await asyncio.sleep(0.2 * len(failures))
+        finally:
+            if auth_task is not None:
+                auth_task.cancel()
+                await asyncio.gather(auth_task, return_exceptions=True)
+            if auth is not None:
+                auth.stop()
+            self._files.shutdown(wait=False, cancel_futures=True)
+            self.ctx.term()
+
+    async def _serve_once(self) -> None:
+        """Serve on fresh sockets until a task fails (raised) or a re-bind is asked (returns)."""
+        self._rebind.clear()
+        router, pub = await self._sockets()
         srv = self.daemon.cfg.server
         log.info(
             "control link on tcp://%s:%d (telemetry :%d)",
@@ -160,19 +216,22 @@ class ControlServer:
             srv.control_port,
             srv.telemetry_port,
         )
-        tasks.append(asyncio.create_task(self._telemetry_loop(pub)))
+        tasks = [
+            asyncio.create_task(self._request_loop(router)),
+            asyncio.create_task(self._telemetry_loop(pub)),
+            asyncio.create_task(self._rebind.wait()),
+            *(asyncio.create_task(lim.run()) for lim in self.limits),
+        ]
         try:
-            await self._request_loop(router)
+            done, _pending = await asyncio.wait(tasks, return_when=asyncio.FIRST_COMPLETED)
+            for t in done:
+                if not t.cancelled() and t.exception() is not None:
+                    raise t.exception()  # type: ignore[misc]
         finally:
             for t in tasks + list(self._tasks):
                 t.cancel()
             await asyncio.gather(*tasks, *self._tasks, return_exceptions=True)
-            router.close(0)
-            pub.close(0)
-            if auth is not None:
-                auth.stop()
-            self._files.shutdown(wait=False, cancel_futures=True)
-            self.ctx.term()
+            self._close_sockets(router, pub)
 
     async def _telemetry_loop(self, pub: zmq.asyncio.Socket) -> None:
         period = 1.0 / self.daemon.cfg.server.telemetry_hz
@@ -234,6 +293,14 @@ class ControlServer:
             reply = error_reply(req.id, ErrorCode.DISK_FULL, str(e))
         except (SessionError, archive.ArchiveError) as e:
             reply = error_reply(req.id, ErrorCode.CONFLICT, str(e))
+        except SessionIdError as e:
+            reply = error_reply(req.id, ErrorCode.INVALID_ARGS, str(e))
+        except DeadmanStopped as e:
+            reply = error_reply(req.id, ErrorCode.DEADMAN, str(e))
+        except OSError as e:  # the robot's own trouble (EMFILE, EIO): say so, not "internal"
+            log.error("%s failed: %s", req.op, e)
+            code = ErrorCode.DISK_FULL if e.errno == errno.ENOSPC else ErrorCode.IO_ERROR
+            reply = error_reply(req.id, code, f"{req.op}: {e}")
         except Exception as e:  # a bug must not take the daemon down: answer and log it
             log.exception("internal error handling %s", req.op)
             reply = error_reply(req.id, ErrorCode.INTERNAL, f"{type(e).__name__}: {e}")
@@ -253,12 +320,12 @@ class ControlServer:
         return drive_telemetry(self.daemon)
 
     async def _estop(self, _args: Any) -> Any:
-        self.daemon.arbiter.estop(self.daemon.clock.now_ns())
+        self.daemon.latch_estop()
         log.warning("e-stop latched by the station")
         return drive_telemetry(self.daemon)
 
     async def _release(self, _args: Any) -> Any:
-        self.daemon.arbiter.release(self.daemon.clock.now_ns())
+        self.daemon.release_estop()
         log.info("e-stop released")
         return drive_telemetry(self.daemon)
 
@@ -319,3 +386,15 @@ class ControlServer:
         length = min(args.length, MAX_CHUNK_BYTES, layout.size - args.offset)
         data = await loop.run_in_executor(self._files, layout.read, args.offset, length)
         return {"offset": args.offset, "length": len(data)}, data
+
+
+async def _bind(sock: zmq.asyncio.Socket, endpoint: str) -> None:
+    """Bind, waiting briefly for a just-closed socket's listener to let go of the port."""
+    for attempt in range(50):
+        try:
+            sock.bind(endpoint)
+            return
+        except zmq.ZMQError as e:
+            if e.errno != errno.EADDRINUSE or attempt == 49:
+                raise
+            await asyncio.sleep(0.02)

@@ -37,7 +37,9 @@ def simulate(
     clock = VirtualClock(START_NS)
     rig = build_rig(cfg, clock, camera=camera)
     drive = make_drive_source(cfg, rig, START_NS, pattern=pattern, script=script)
-    arbiter = DriveArbiter(cfg.drive, rig.motors, START_NS)
+    arbiter = DriveArbiter(
+        cfg.drive, rig.motors, START_NS, max_track_speed=cfg.devices.motors.max_track_speed
+    )
     sampler = Sampler(
         encoders=rig.encoders,
         imu=rig.imu,

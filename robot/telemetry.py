@@ -5,6 +5,8 @@ from __future__ import annotations
 import shutil
 from typing import TYPE_CHECKING
 
+import msgspec
+
 from shared.protocol import (
     PROTOCOL_VERSION,
     DriveTelemetry,
@@ -73,6 +75,8 @@ def build_telemetry(daemon: Daemon, seq: int) -> Telemetry:
     pose = None
     if daemon.live_pose is not None:
         pose = daemon.live_pose.latest
+        if pose is not None:  # the driver must see how stale the pose is, not just where
+            pose = msgspec.structs.replace(pose, age_s=(daemon.clock.now_ns() - pose.t_ns) / 1e9)
         warnings.extend(daemon.live_pose.warnings())
     session = session_telemetry(daemon)
     if session.last_error:

@@ -21,12 +21,21 @@ from typing import Annotated, Any
 
 import msgspec
 
+from shared import msgpack_bounds
+
 PROTOCOL_VERSION = 1
 TELEMETRY_TOPIC = b"telemetry"
 #: Requests are small; anything larger is dropped by ZeroMQ (ZMQ_MAXMSGSIZE).
 MAX_REQUEST_BYTES = 64 * 1024
 #: The largest chunk a station may ask for in one pull_chunk.
 MAX_CHUNK_BYTES = 4 * 1024 * 1024
+#: The largest first frame of a reply a station accepts (a session list, a manifest).
+MAX_REPLY_BYTES = 8 * 1024 * 1024
+#: Checked before decoding (shared.msgpack_bounds): a request's args are flat; replies and
+#: telemetry nest a few levels (a manifest holds the config and the survey).
+REQUEST_BOUNDS = msgpack_bounds.Bounds(max_depth=6, max_items=4096)
+REPLY_BOUNDS = msgpack_bounds.Bounds(max_depth=32, max_items=200_000)
+TELEMETRY_BOUNDS = msgpack_bounds.Bounds(max_depth=8, max_items=4096)
 
 SessionId = Annotated[str, msgspec.Meta(min_length=1, max_length=80)]
 
@@ -88,6 +97,9 @@ class ErrorCode:
     ESTOPPED = "estopped"
     DISK_FULL = "disk_full"
     INTERNAL = "internal"
+    IO_ERROR = "io_error"  # the robot could not read or write (e.g. out of file descriptors)
+    DEADMAN = "deadman"  # the deadman stopped the robot: send a stop before driving again
+    BAD_REPLY = "bad_reply"  # (station side) the robot's reply was not a readable reply
 
 
 class Request(msgspec.Struct, forbid_unknown_fields=True):
@@ -161,6 +173,7 @@ class PoseTelemetry(msgspec.Struct):
     y: float
     theta: float
     source: str
+    age_s: float | None = None  # how old the pose was when the message was sent
 
 
 class Telemetry(msgspec.Struct):
@@ -195,10 +208,13 @@ def encode(msg: msgspec.Struct) -> bytes:
 def decode_request(frame: bytes) -> Request:
     """Parse and version-check a request; raises ProtocolError with a stable code."""
     try:
+        msgpack_bounds.check(frame, REQUEST_BOUNDS)
         req = _request_decoder.decode(frame)
+    except msgpack_bounds.BoundsError as e:
+        raise ProtocolError(ErrorCode.BAD_MESSAGE, f"not a request: {e}") from None
     except msgspec.ValidationError as e:
         raise ProtocolError(ErrorCode.BAD_MESSAGE, f"not a request: {e}") from None
-    except msgspec.DecodeError as e:
+    except (msgspec.DecodeError, RecursionError) as e:
         raise ProtocolError(ErrorCode.BAD_MESSAGE, f"not msgpack: {e}") from None
     if req.v != PROTOCOL_VERSION:
         raise ProtocolError(
@@ -223,12 +239,25 @@ def parse_args(req: Request) -> Any:
     return args
 
 
+def _decode_bounded(
+    frame: bytes, bounds: msgpack_bounds.Bounds, decoder: msgspec.msgpack.Decoder[Any], what: str
+) -> Any:
+    try:
+        msgpack_bounds.check(frame, bounds)
+        return decoder.decode(frame)
+    except (msgspec.DecodeError, RecursionError, ValueError) as e:  # ValidationError, bounds
+        raise ProtocolError(ErrorCode.BAD_REPLY, f"not a {what}: {e}") from None
+
+
 def decode_reply(frame: bytes) -> Reply:
-    return _reply_decoder.decode(frame)
+    """A reply, bounded before decoding; ProtocolError(BAD_REPLY) for anything else."""
+    reply: Reply = _decode_bounded(frame, REPLY_BOUNDS, _reply_decoder, "reply")
+    return reply
 
 
 def decode_telemetry(frame: bytes) -> Telemetry:
-    return _telemetry_decoder.decode(frame)
+    t: Telemetry = _decode_bounded(frame, TELEMETRY_BOUNDS, _telemetry_decoder, "telemetry message")
+    return t
 
 
 def ok_reply(req_id: int, result: Any) -> bytes:

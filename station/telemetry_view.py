@@ -35,7 +35,10 @@ def telemetry_table(t: Telemetry, title: str = "robot") -> Table:
     table.add_row("disk free", f"{t.disk_free_mb / 1000:.1f} GB")
     if t.pose is not None:
         p = t.pose
-        table.add_row("pose", f"x {p.x:.3f} m  y {p.y:.3f} m  θ {p.theta:+.3f} rad ({p.source})")
+        age = f", {p.age_s:.2f} s old" if p.age_s is not None else ""
+        table.add_row(
+            "pose", f"x {p.x:.3f} m  y {p.y:.3f} m  θ {p.theta:+.3f} rad ({p.source}{age})"
+        )
     for w in t.warnings:
         table.add_row("warning", Text(w, style="yellow"))
     return table
