@@ -62,6 +62,7 @@ class PeerLimit:
         self.name = name
         self.port = port
         self.max_peers = max_peers
+        self.sock = sock
         self.monitor = sock.get_monitor_socket(_EVENTS)
         self.open: set[int] = set()
         self.refused = 0
@@ -98,4 +99,6 @@ class PeerLimit:
                 self._log(str(event), "%s: %s (%d so far)", self.name, _FAILED[event], self.failed)
 
     def close(self) -> None:
+        # without disable_monitor first, the socket's close never completes (nor frees its port)
+        self.sock.disable_monitor()
         self.monitor.close(0)

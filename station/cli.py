@@ -113,6 +113,7 @@ def cmd_keys(args: argparse.Namespace) -> int:
 
 
 def cmd_status(args: argparse.Namespace) -> int:
+    from station.client import RobotTimeout
     from station.telemetry_view import telemetry_table
 
     with connect(args) as client:
@@ -123,12 +124,46 @@ def cmd_status(args: argparse.Namespace) -> int:
             console.print(telemetry_table(client.telemetry(timeout_s=client.cfg.timeout_s)))
             return 0
         with Live(console=console, auto_refresh=False) as live:
+            lost = False
             while True:
-                t = client.telemetry(timeout_s=client.cfg.timeout_s)
+                try:  # the robot sends >= 5 Hz: a second without telemetry is a lost link
+                    t = client.telemetry(timeout_s=WATCH_LOST_S)
+                except RobotTimeout:
+                    if not lost:
+                        lost = True
+                        if args.json:
+                            print(json.dumps({"link": "lost"}), flush=True)
+                        else:
+                            live.update(_link_lost(client.cfg.robot), refresh=True)
+                    client.reset_telemetry()  # reconnect afresh (robotd may have restarted)
+                    continue
+                lost = False
                 if args.json:
                     print(msgspec.json.encode(t).decode(), flush=True)
                 else:
                     live.update(telemetry_table(t, title=f"robot {client.cfg.robot}"), refresh=True)
+
+
+#: ``status --watch`` says "link lost" after this long without telemetry.
+WATCH_LOST_S = 1.0
+
+
+def _link_lost(robot: str) -> Any:
+    from rich.text import Text
+
+    return Text(f"robot {robot}: LINK LOST (no telemetry for 1 s); reconnecting…", style="bold red")
+
+
+def cmd_estop(args: argparse.Namespace) -> int:
+    """Latch the e-stop (it survives a robotd restart), or release it."""
+    with connect(args) as client:
+        if args.action == "release":
+            client.call("release")
+            print("e-stop released: the robot may drive again")
+        else:
+            client.call("estop")
+            print("E-STOP latched (kept across robotd restarts): `station estop release` to drive")
+    return 0
 
 
 def _session_table(rows: list[dict[str, Any]]) -> Table:
@@ -448,6 +483,11 @@ def build_parser() -> argparse.ArgumentParser:
     st.add_argument("--watch", action="store_true", help="keep updating (Ctrl-C to stop)")
     st.add_argument("--json", action="store_true", help="JSON (one object a line with --watch)")
     st.set_defaults(func=cmd_status)
+
+    es = sub.add_parser("estop", help="latch the robot's e-stop (kept across restarts), or release")
+    add_link_args(es)
+    es.add_argument("action", nargs="?", choices=("latch", "release"), default="latch")
+    es.set_defaults(func=cmd_estop)
 
     ses = sub.add_parser("session", help="start, stop, list and inspect sessions on the robot")
     ssub = ses.add_subparsers(dest="session_command", required=True)

@@ -4,6 +4,14 @@ CurveZMQ client on both sockets: our key pair, and the robot's public key
 pinned from the config (a robot with another key cannot answer). Requests
 carry ids, so several may be in flight (``send`` / ``recv``), which the
 pipelined archive download uses; ``call`` is the one-request convenience.
+
+Every limit is set before the socket connects, so it holds from the first
+reply: a frame larger than the protocol allows makes ZeroMQ drop the link,
+and a reply is bounded (depth, values) before it is decoded, so a hostile
+robot gets a one-line error, not a traceback or the station's memory. When no
+answer comes, the socket's own events (and, if need be, one plain TCP probe)
+say why: name not resolved, connection refused, no route or timeout, or
+connected but the handshake was refused (``station.link_diagnosis``).
 """
 
 from __future__ import annotations
@@ -17,7 +25,10 @@ import zmq
 from shared.keys import load_public, load_secret
 from shared.protocol import (
     MAX_CHUNK_BYTES,
+    MAX_REPLY_BYTES,
     TELEMETRY_TOPIC,
+    ErrorCode,
+    ProtocolError,
     Reply,
     Telemetry,
     decode_reply,
@@ -25,6 +36,7 @@ from shared.protocol import (
     request,
 )
 from station.config import StationConfig
+from station.link_diagnosis import LinkWatch, NameNotResolved, resolve
 
 
 class RobotError(RuntimeError):
@@ -40,22 +52,42 @@ class RobotTimeout(TimeoutError):
     """No answer in time: the robot is down, unreachable, or does not accept our key."""
 
 
+class RobotUnreachable(RobotTimeout):
+    """We know why there is no answer (refused, name not resolved, handshake refused)."""
+
+
+#: After this long without an answer the link's events are looked at to say why.
+DIAGNOSE_AFTER_S = 1.0
+
+
 class RobotClient:
     def __init__(self, cfg: StationConfig, *, insecure: bool = False) -> None:
         self.cfg = cfg
+        try:  # an unknown name: one line, at once (ZeroMQ would retry it for ever)
+            resolve(cfg.robot, cfg.control_port)
+        except NameNotResolved as e:
+            raise RobotUnreachable(str(e)) from None
         self.ctx = zmq.Context()
         self._keys: tuple[bytes, bytes, bytes] | None = None
         if not insecure:
             public, secret = load_secret(cfg.keys_path / "station.key_secret")
             self._keys = (public, secret, load_public(cfg.robot_key_path))
-        self.sock = self._socket(zmq.DEALER, cfg.control_port)
-        self.sock.setsockopt(zmq.MAXMSGSIZE, MAX_CHUNK_BYTES + 64 * 1024)
-        self.sock.setsockopt(zmq.RCVHWM, 0)
+        # limits before connect: they must hold from the robot's first reply (a pull
+        # chunk is the largest frame; the reply beside it is bounded on its own)
+        self.sock = self._socket(
+            zmq.DEALER,
+            cfg.control_port,
+            {zmq.MAXMSGSIZE: max(MAX_CHUNK_BYTES, MAX_REPLY_BYTES), zmq.RCVHWM: 0},
+        )
+        self.watch = LinkWatch(self.sock, cfg.robot, cfg.control_port)
         self._ids = itertools.count(1)
         self._sub: zmq.Socket[Any] | None = None
+        self._sub_watch: LinkWatch | None = None
 
-    def _socket(self, kind: int, port: int) -> zmq.Socket[Any]:
+    def _socket(self, kind: int, port: int, options: dict[int, int]) -> zmq.Socket[Any]:
         sock = self.ctx.socket(kind)
+        for opt, value in options.items():
+            sock.setsockopt(opt, value)
         sock.setsockopt(zmq.LINGER, 0)
         sock.setsockopt(zmq.HEARTBEAT_IVL, 1000)
         sock.setsockopt(zmq.HEARTBEAT_TIMEOUT, 3000)
@@ -68,10 +100,19 @@ class RobotClient:
         return sock
 
     def close(self) -> None:
+        self.watch.close()
         self.sock.close(0)
+        self.reset_telemetry()
+        self.ctx.term()
+
+    def reset_telemetry(self) -> None:
+        """Drop the telemetry socket; the next ``telemetry()`` connects afresh."""
+        if self._sub_watch is not None:
+            self._sub_watch.close()
+            self._sub_watch = None
         if self._sub is not None:
             self._sub.close(0)
-        self.ctx.term()
+            self._sub = None
 
     def __enter__(self) -> RobotClient:
         return self
@@ -81,6 +122,23 @@ class RobotClient:
 
     # -- requests ---------------------------------------------------------------------
 
+    def _wait(
+        self, sock: zmq.Socket[Any], watch: LinkWatch, port: int, timeout: float, what: str
+    ) -> None:
+        """Until ``sock`` has a message; RobotUnreachable as soon as the link says why not."""
+        start = time.monotonic()
+        while not sock.poll(round(min(timeout, DIAGNOSE_AFTER_S) * 1000)):
+            waited = time.monotonic() - start
+            if waited >= DIAGNOSE_AFTER_S:
+                why = watch.diagnose(final=waited >= timeout)
+                if why is not None:
+                    raise RobotUnreachable(f"{self.cfg.robot}:{port}: {why}")
+            if waited >= timeout:
+                raise RobotTimeout(
+                    f"no {what} from {self.cfg.robot}:{port} within {timeout:g} s "
+                    "(is robotd running, and is this station's key authorized?)"
+                )
+
     def send(self, op: str, **args: Any) -> int:
         req_id = next(self._ids)
         self.sock.send(request(req_id, op, **args))
@@ -89,13 +147,14 @@ class RobotClient:
     def recv(self, timeout_s: float | None = None) -> tuple[Reply, list[bytes]]:
         """The next reply (and any extra frames), whatever request it answers."""
         timeout = self.cfg.timeout_s if timeout_s is None else timeout_s
-        if not self.sock.poll(round(timeout * 1000)):
-            raise RobotTimeout(
-                f"no reply from {self.cfg.robot}:{self.cfg.control_port} within {timeout:g} s "
-                "(is robotd running, and is this station's key authorized?)"
-            )
+        self._wait(self.sock, self.watch, self.cfg.control_port, timeout, "reply")
         frames = self.sock.recv_multipart(copy=True)
-        return decode_reply(frames[0]), frames[1:]
+        try:
+            return decode_reply(frames[0]), frames[1:]
+        except ProtocolError as e:
+            raise RobotError(
+                ErrorCode.BAD_REPLY, f"{self.cfg.robot}:{self.cfg.control_port}: {e.message}"
+            ) from None
 
     def call(self, op: str, timeout_s: float | None = None, **args: Any) -> Any:
         req_id = self.send(op, **args)
@@ -113,15 +172,19 @@ class RobotClient:
 
     def telemetry(self, timeout_s: float = 2.0) -> Telemetry:
         if self._sub is None:
-            self._sub = self._socket(zmq.SUB, self.cfg.telemetry_port)
-            self._sub.setsockopt(zmq.SUBSCRIBE, TELEMETRY_TOPIC)
-            self._sub.setsockopt(zmq.RCVHWM, 4)
-        if not self._sub.poll(round(timeout_s * 1000)):
-            raise RobotTimeout(
-                f"no telemetry from {self.cfg.robot}:{self.cfg.telemetry_port} within "
-                f"{timeout_s:g} s (is robotd running, and is this station's key authorized?)"
+            self._sub = self._socket(
+                zmq.SUB, self.cfg.telemetry_port, {zmq.MAXMSGSIZE: 1 << 20, zmq.RCVHWM: 4}
             )
-        _topic, body = self._sub.recv_multipart()
+            self._sub.setsockopt(zmq.SUBSCRIBE, TELEMETRY_TOPIC)
+            self._sub_watch = LinkWatch(self._sub, self.cfg.robot, self.cfg.telemetry_port)
+        assert self._sub_watch is not None
+        self._wait(self._sub, self._sub_watch, self.cfg.telemetry_port, timeout_s, "telemetry")
+        frames = self._sub.recv_multipart()
         while self._sub.poll(0):  # only the newest matters
-            _topic, body = self._sub.recv_multipart()
-        return decode_telemetry(body)
+            frames = self._sub.recv_multipart()
+        try:
+            return decode_telemetry(frames[-1])
+        except ProtocolError as e:
+            raise RobotError(
+                ErrorCode.BAD_REPLY, f"{self.cfg.robot}:{self.cfg.telemetry_port}: {e.message}"
+            ) from None

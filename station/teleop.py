@@ -16,6 +16,13 @@ answers the drive ops in the order sent, so the answer to a later one means
 every earlier one was answered or lost: that is how a probe's answer clears
 the stall after the robot restarted.
 
+A gap in the loop's own running (the process was stopped, SIGSTOP / Ctrl-Z
+from another terminal, or the laptop slept) drops the key state and the keys
+typed meanwhile: the robot's deadman has stopped it by then, and motion
+resumes only on a fresh key press, which sends a stop first (the robot
+refuses drive commands after a deadman stop until a stop starts a new
+sequence). A "deadman" refusal does the same.
+
 The terminal is restored on every way out: the end, an exception, SIGTERM or
 SIGHUP (``SignalGuard``); only SIGKILL cannot be caught, and then the
 robot's deadman stops the motors.
@@ -58,6 +65,8 @@ SESSION_SETTLE_S = 0.5
 IN_ORDER_OPS = {"drive", "stop", "estop", "release", "status"}
 #: The longest the loop sleeps in select (keeps the link state and redraws fresh).
 MAX_WAIT_S = 0.05
+#: The loop ran late by more than this: it was stopped or starved; the key state is stale.
+GAP_S = 0.25
 
 
 class TeleopError(ValueError):
@@ -143,6 +152,7 @@ class Teleop:
     session_settle_until: float = 0.0
     last_probe: float = 0.0
     our_session: str | None = None  # the session this run started (stopped on quit)
+    rearm: bool = False  # the next drive starts a new sequence: a stop goes first
     message: str = ""
     message_style: str = ""
 
@@ -161,6 +171,9 @@ class Teleop:
             return False
         if cmd.op == "drive":
             if not self.link.stalled(now):
+                if self.rearm:
+                    self.send("stop", now)
+                    self.rearm = False
                 self.send("drive", now, linear=cmd.linear, angular=cmd.angular)
         elif cmd.op == "record":
             if self.session_pending:
@@ -178,6 +191,12 @@ class Teleop:
             elif cmd.op == "release":
                 self.say("e-stop release sent")
         return True
+
+    def stale(self, why: str) -> None:
+        """The key state no longer reflects the operator: forget it; a fresh press drives."""
+        self.machine.held = None
+        self.rearm = True
+        self.say(f"{why}: press a motion key again to drive", "bold yellow")
 
     def probe(self, now: float) -> None:
         """While stalled, a status request every STALL_S: its answer tells the link is back."""
@@ -200,6 +219,8 @@ class Teleop:
                 if reply.error.code == ErrorCode.ESTOPPED:
                     self.machine.note_estopped()
                     self.say("the robot is e-stopped: press g to release", "bold red")
+                elif reply.error.code == ErrorCode.DEADMAN:
+                    self.stale("the deadman stopped the robot")
                 else:
                     self.say(f"{op}: {reply.error.code}: {reply.error.message}", "red")
                 continue
@@ -336,6 +357,7 @@ def run_teleop(
 def _loop(fd: int, run: Teleop, decoder: KeyDecoder, live: Live) -> None:
     machine = run.machine
     next_redraw = 0.0
+    last = time.monotonic()
     while True:
         now = time.monotonic()
         deadlines = [d for d in (machine.next_deadline(), decoder.deadline()) if d is not None]
@@ -343,6 +365,11 @@ def _loop(fd: int, run: Teleop, decoder: KeyDecoder, live: Live) -> None:
         ready, _w, _x = select.select([fd], [], [], max(0.0, wait))
         now = time.monotonic()
         keys: list[str] = []
+        if now - last > MAX_WAIT_S + GAP_S:  # we were stopped: what was typed meanwhile is stale
+            termios.tcflush(fd, termios.TCIFLUSH)
+            ready = []
+            run.stale(f"this station was paused for {now - last:.1f} s")
+        last = now
         if ready:
             try:
                 data = os.read(fd, 1024)

@@ -481,3 +481,31 @@ def test_bad_pattern_script_scale_and_dead_link_are_one_line_errors(tmp_path: Pa
     _one_line_error(runs[2], 2, "segments[0].duration: must be > 0")
     _one_line_error(runs[3], 2, "--speed-scale must be > 0")
     _one_line_error(runs[4], 3, "no reply from 127.0.0.1")
+
+
+def test_sigstop_and_sigcont_of_teleop_do_not_resume_motion(
+    link: RobotLink, pty_station: Callable[..., PtyStation]
+) -> None:
+    client: Any = link.client()
+    with client:
+        st = pty_station()
+        st.wait_for(b"release e-stop")
+        st.hold(b"i", 0.6)
+        assert _status(client)["drive"]["left"] > 0.2
+        st.proc.send_signal(signal.SIGSTOP)
+        try:
+            st.hold(b"i", 0.8)  # the key is still held: its repeats queue up in the terminal
+            assert _wait(lambda: _status(client)["drive"]["deadman"], 3.0), "no deadman stop"
+        finally:
+            st.proc.send_signal(signal.SIGCONT)
+        # no operator action after SIGCONT: neither the queued keys nor the old key state move it
+        end = time.monotonic() + 1.5
+        while time.monotonic() < end:
+            d = _status(client)["drive"]
+            assert d["left"] == 0.0 and d["right"] == 0.0, d
+            time.sleep(0.02)
+        st.wait_for(b"paused")
+        st.hold(b"i", 0.6)  # a fresh key press drives again (the station re-arms with a stop)
+        assert _status(client)["drive"]["left"] > 0.1
+        st.type(b"\x03")
+        assert st.proc.wait(timeout=5) == 0

@@ -1,0 +1,442 @@
+"""A real robotd over loopback against hostile peers: it keeps serving, nothing is lost.
+
+Nested and fuzzed requests, a descriptor flood under a low ``ulimit -n``, a
+revoked key, a latched e-stop across kill -9, the deadman's new sequence; and
+a fake robot sending hostile replies to the real station.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import random
+import resource
+import socket
+import subprocess
+import sys
+import time
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import msgspec
+import pytest
+import zmq
+
+from shared.keys import load_secret
+from shared.protocol import OPS, PROTOCOL_VERSION, request
+from station.client import RobotError, RobotTimeout, RobotUnreachable
+from tests.conftest import REPO, RobotLink, StallProbe, cli_env, free_port, wait_for
+from tests.test_link import RawPeer
+
+
+def _nocam(root: Path) -> tuple[str, ...]:
+    cfg = root / "nocam.toml"
+    cfg.write_text('[devices.camera]\nbackend = "none"\n')
+    return ("--config", str(cfg))
+
+
+@pytest.fixture(scope="module")
+def link(tmp_path_factory: pytest.TempPathFactory) -> Iterator[RobotLink]:
+    root = tmp_path_factory.mktemp("hostile")
+    lk = RobotLink(root, _nocam(root))
+    try:
+        yield lk
+    finally:
+        lk.stop()
+
+
+def _nested(depth: int) -> bytes:
+    """A request whose args nest ``depth`` one-element arrays deep (about 1 kB for 1,000)."""
+    inner = b"\x91" * depth + b"\x00"
+    head = msgspec.msgpack.encode({"v": PROTOCOL_VERSION, "id": 5, "op": "drive"})
+    # a fixmap of 3 entries becomes 4: ..., "args": {"x": [[[...]]]}
+    return bytes([head[0] + 1]) + head[1:] + b"\xa4args\x81\xa1x" + inner
+
+
+def _fuzz(rng: random.Random) -> bytes:
+    """One hostile request: random bytes, a mutated valid one, or odd values for real ops."""
+    kind = rng.random()
+    values: list[Any] = [
+        None, True, -1, 2**63 - 1, -(2**63), 1e308, float("nan"), "", "x" * 70, "café",
+        "../../x", "\x00", [], {}, [1, [2, [3]]], {"a": {"b": 1}}, b"\xff\xfe",
+    ]  # fmt: skip
+    if kind < 0.2:
+        return rng.randbytes(rng.randint(0, 64))
+    op = rng.choice([*OPS, "nope", "", 7])
+    args: Any = {}
+    for name in rng.sample(["linear", "angular", "id", "label", "offset", "length", "z"], 3):
+        args[name] = rng.choice(values)
+    if op == "session_start" and rng.random() < 0.5:
+        args = {"label": rng.choice(["café", "日本", "a/b", "x" * 64, " ", "ok-1"])}
+    msg: dict[str, Any] = {"v": rng.choice([1, 1, 1, 2]), "id": rng.randint(0, 2**31), "op": op}
+    msg["args"] = args if rng.random() < 0.9 else rng.choice(values)
+    data = msgspec.msgpack.encode(msg)
+    if kind < 0.4:  # flip a byte of a valid-looking request
+        i = rng.randrange(len(data))
+        data = data[:i] + bytes([rng.randrange(256)]) + data[i + 1 :]
+    return data
+
+
+def _status_time(peer: RawPeer, rid: int) -> float:
+    t = time.monotonic()
+    reply = peer.ask(request(rid, "status"), timeout=5.0)
+    assert reply is not None and reply["ok"] and reply["id"] == rid, reply
+    return time.monotonic() - t
+
+
+def _drain(peer: RawPeer, expect: int, timeout: float = 10.0) -> list[dict[str, Any]]:
+    out = []
+    deadline = time.monotonic() + timeout
+    while len(out) < expect and peer.sock.poll(max(1, round((deadline - time.monotonic()) * 1000))):
+        out.append(msgspec.to_builtins(msgspec.msgpack.decode(peer.sock.recv_multipart()[0])))
+    return out
+
+
+def test_nested_and_fuzzed_requests_leave_status_and_estop_working(link: RobotLink) -> None:
+    peer = RawPeer(link)
+    try:
+        for k in range(10):  # the issue's message: 7 of 10 ended the link for good
+            frame = _nested(1000)
+            assert len(frame) < 1100
+            reply = peer.ask(frame)
+            assert reply is not None and reply["error"]["code"] == "bad_message", reply
+            assert "nested deeper" in reply["error"]["message"]
+            _status_time(peer, 100 + k)
+        rng = random.Random(12)
+        codes: dict[str, int] = {}
+        for batch in range(4):
+            frames = [_fuzz(rng) for _ in range(500)]
+            for f in frames:
+                peer.sock.send(f)
+            for r in _drain(peer, len(frames)):
+                code = r["error"]["code"] if not r["ok"] else "ok"
+                codes[code] = codes.get(code, 0) + 1
+            with StallProbe() as probe:
+                took = _status_time(peer, 1000 + batch)
+            # within 100 ms of the batch, give or take this VM's measured stalls
+            assert took <= 0.1 + probe.max_late_s, (batch, took, probe.max_late_s)
+        assert "internal" not in codes, codes
+        assert codes.get("bad_message", 0) > 100 and codes.get("invalid_args", 0) > 100, codes
+        with link.client() as c:  # type: ignore[attr-defined]
+            c.call("session_stop") if c.call("status")["session"]["state"] == "recording" else None
+            c.call("release")
+            c.call("stop")
+            # a non-ASCII label works: slugged in the id, kept as given
+            s = c.call("session_start", label="café 日本")
+            assert "cafe" in s["id"] and s["label"] == "café 日本", s
+            c.call("session_stop")
+            c.call("drive", linear=0.2, angular=0.0)
+            assert c.call("estop")["left"] == 0.0
+            with pytest.raises(RobotError) as err:
+                c.call("drive", linear=0.2, angular=0.0)
+            assert err.value.code == "estopped"
+            c.call("release")
+            c.call("stop")
+    finally:
+        peer.close()
+    assert link.proc.poll() is None
+    log = (link.root / "robotd.log").read_text()
+    assert "Traceback" not in log, log[-3000:]
+
+
+def test_deadman_stop_needs_a_new_command_sequence(link: RobotLink) -> None:
+    with link.client() as c:  # type: ignore[attr-defined]
+        c.call("release")
+        c.call("stop")
+        c.call("drive", linear=0.3, angular=0.0)
+        assert wait_for(lambda: c.call("status")["drive"]["deadman"], 3.0)
+        with pytest.raises(RobotError) as err:  # the stale command stream does not restart it
+            c.call("drive", linear=0.3, angular=0.0)
+        assert err.value.code == "deadman"
+        assert c.call("status")["drive"]["left"] == 0.0
+        c.call("stop")  # a new sequence
+        assert c.call("drive", linear=0.3, angular=0.0)["cmd_linear"] == 0.3
+        c.call("stop")
+
+
+def test_track_limit_holds_at_every_corner(link: RobotLink) -> None:
+    with link.client() as c:  # type: ignore[attr-defined]
+        cfg = c.call("config")
+        limit = cfg["devices"]["motors"]["max_track_speed"]
+        lin, ang = cfg["drive"]["max_linear"], cfg["drive"]["max_angular"]
+        c.call("release")
+        c.call("stop")
+        for v, w in [(lin, ang), (lin, -ang), (-lin, ang), (-lin, -ang), (0, ang), (lin, 0)]:
+            peak = 0.0
+            t_end = time.monotonic() + 1.0
+            while time.monotonic() < t_end:  # through the whole ramp
+                d = c.call("drive", linear=v, angular=w)
+                peak = max(peak, abs(d["left"]), abs(d["right"]))
+                time.sleep(0.03)
+            assert peak <= limit + 1e-9, (v, w, peak)
+            assert peak > 0.5 * limit
+            c.call("stop")
+            assert wait_for(lambda: c.call("status")["drive"]["left"] == 0.0, 3.0)
+
+
+def test_revoked_key_is_cut_off_and_malformed_files_are_ignored(link: RobotLink) -> None:
+    lk = link
+    authorized = lk.state / "authorized_keys"
+    (authorized / "broken.key").write_text("this is not a key\n")
+    (authorized / "secret.key").write_bytes((lk.station_keys / "station.key_secret").read_bytes())
+    with lk.client() as c:  # type: ignore[attr-defined]
+        assert c.call("status")["v"] == PROTOCOL_VERSION
+        c.telemetry(timeout_s=3.0)
+        (authorized / "station.key").unlink()
+        revoked = time.monotonic()
+
+        def cut() -> bool:
+            try:
+                c.call("status", timeout_s=1.0)
+                return False
+            except RobotTimeout:
+                return True
+
+        assert wait_for(cut, 10.0), "the revoked station still gets answers"
+        assert time.monotonic() - revoked < 2.0 + 1.0 + 5.0  # reload period + one call
+
+        def no_telemetry() -> bool:  # once what was buffered before the cut is read
+            try:
+                c.telemetry(timeout_s=1.5)
+                return False
+            except RobotTimeout:
+                return True
+
+        assert wait_for(no_telemetry, 10.0), "the revoked station still gets telemetry"
+    with lk.client() as c, pytest.raises(RobotUnreachable) as err:  # type: ignore[attr-defined]
+        c.call("status", timeout_s=3.0)
+    assert "refused this station's key" in str(err.value)
+    log = (lk.root / "robotd.log").read_text()
+    assert "broken.key: ignored" in log and "secret.key: ignored" in log
+    assert "is no longer authorized" in log
+    assert "refused station key SHA256:" in log
+    # authorized again: the station gets in again (the module's later tests need it)
+    for name in ("broken.key", "secret.key"):
+        (authorized / name).unlink()
+    (authorized / "station.key").write_bytes((lk.station_keys / "station.key").read_bytes())
+    with lk.client() as c:  # type: ignore[attr-defined]
+        assert wait_for(lambda: _answers(c), 15)
+
+
+def test_latched_estop_survives_kill_and_restart(link: RobotLink) -> None:
+    lk = link  # the last test of the module's robotd: it kills and restarts it
+    r = lk.station("estop")
+    assert r.returncode == 0 and "E-STOP latched" in r.stdout, r.stderr
+    lk.proc.kill()
+    lk.proc.wait()
+    lk.log.close()
+    lk.log = open(lk.root / "robotd.log", "a")  # noqa: SIM115 (closed by stop())
+    lk.proc = subprocess.Popen(lk.proc.args, stdout=lk.log, stderr=subprocess.STDOUT,
+                               text=True, env=cli_env())  # fmt: skip
+    lk.wait_ready()
+    with lk.client() as c:  # type: ignore[attr-defined]
+        assert c.call("status")["drive"]["estop"] is True
+        with pytest.raises(RobotError) as err:
+            c.call("drive", linear=0.2, angular=0.0)
+        assert err.value.code == "estopped"
+        r = lk.station("estop", "release")
+        assert r.returncode == 0, r.stderr
+        assert c.call("drive", linear=0.2, angular=0.0)["estop"] is False
+        c.call("stop")
+
+
+def _limit_fds(n: int) -> None:
+    resource.setrlimit(resource.RLIMIT_NOFILE, (n, n))
+
+
+def _manifest(folder: Path) -> dict[str, Any]:
+    data: dict[str, Any] = json.loads((folder / "manifest.json").read_text())
+    return data
+
+
+def test_descriptor_flood_under_a_low_ulimit(tmp_path: Path) -> None:
+    """600 plain TCP connections against robotd at ``ulimit -n 192``, while it records."""
+    lk = RobotLink.__new__(RobotLink)
+    # as RobotLink, but robotd under a low descriptor limit and a small peer cap
+    cfg = tmp_path / "flood.toml"
+    cfg.write_text('[devices.camera]\nbackend = "none"\n[server]\nmax_peers = 48\n')
+    _start_limited(lk, tmp_path, ("--config", str(cfg)), 192)
+    flood: list[socket.socket] = []
+    try:
+        with lk.client() as c:  # type: ignore[attr-defined]
+            sid = c.call("session_start", label="flood")["id"]
+            folder = lk.state / "sessions" / sid
+            assert wait_for(lambda: _manifest(folder)["durable_records"] > 5, 10)
+            for _ in range(600):
+                s = socket.socket()
+                s.settimeout(2.0)
+                try:
+                    s.connect(("127.0.0.1", lk.control_port))
+                except OSError:
+                    s.close()
+                    continue
+                flood.append(s)
+            before = _manifest(folder)["durable_records"]
+            # the recorder stays durable during the flood (the 1 s durability loop goes on)
+            assert wait_for(lambda: _manifest(folder)["durable_records"] >= before + 15, 15), (
+                before,
+                _manifest(folder)["durable_records"],
+            )
+            stopped = c.call("session_stop", timeout_s=10.0)  # the existing link still works
+            assert stopped["state"] == "closed"
+        m = _manifest(folder)
+        assert m["state"] == "closed" and m["durable_records"] == m["counts"]["records"]
+    finally:
+        for s in flood:
+            s.close()
+    try:
+        # once the flood stops, a new station connects
+        with lk.client() as c:  # type: ignore[attr-defined]
+            assert wait_for(lambda: _answers(c), 15), "no new station could connect"
+        log = (lk.root / "robotd.log").read_text()
+        assert "server.max_peers" in log and "Traceback" not in log, log[-3000:]
+        assert lk.proc.poll() is None
+    finally:
+        lk.stop()
+
+
+def _answers(c: Any) -> bool:
+    try:
+        return bool(c.call("status", timeout_s=1.0)["v"] == PROTOCOL_VERSION)
+    except RobotTimeout:
+        return False
+
+
+def _start_limited(lk: RobotLink, root: Path, extra: tuple[str, ...], nofile: int) -> None:
+    """RobotLink's set-up with robotd started under RLIMIT_NOFILE = ``nofile``."""
+    real_popen = subprocess.Popen
+
+    def popen(*a: Any, **kw: Any) -> Any:
+        kw["preexec_fn"] = lambda: _limit_fds(nofile)
+        return real_popen(*a, **kw)
+
+    subprocess.Popen = popen  # type: ignore[misc,assignment]
+    try:
+        RobotLink.__init__(lk, root, extra)
+    finally:
+        subprocess.Popen = real_popen  # type: ignore[misc]
+
+
+# -- a fake robot holding the pinned key, against the real station ------------------------
+
+
+class FakeRobot:
+    """A CurveZMQ ROUTER with the robot's key that answers every request with ``reply``."""
+
+    def __init__(self, lk: RobotLink, frames: list[bytes]) -> None:
+        self.ctx = zmq.Context()
+        self.sock = self.ctx.socket(zmq.ROUTER)
+        public, secret = load_secret(lk.state / "keys" / "robot.key_secret")
+        self.sock.curve_server = True
+        self.sock.curve_publickey = public
+        self.sock.curve_secretkey = secret
+        self.sock.setsockopt(zmq.LINGER, 0)
+        self.port = free_port()
+        self.sock.bind(f"tcp://127.0.0.1:{self.port}")
+        self.frames = frames
+        self._stop = False
+        import threading
+
+        self.thread = threading.Thread(target=self._run, daemon=True)
+        self.thread.start()
+
+    def _run(self) -> None:
+        while not self._stop:
+            if self.sock.poll(50):
+                peer, *_ = self.sock.recv_multipart()
+                with contextlib.suppress(zmq.ZMQError):  # the station went away meanwhile
+                    self.sock.send_multipart([peer, *self.frames])
+
+    def close(self) -> None:
+        self._stop = True
+        self.thread.join()
+        self.sock.close(0)
+        self.ctx.term()
+
+
+def test_fake_robot_nested_and_oversized_replies(tmp_path: Path) -> None:
+    lk = RobotLink.__new__(RobotLink)
+    _keys_only(lk, tmp_path)
+    nested = b"\x84\xa1v\x01\xa2id\x01\xa2ok\xc3\xa6result" + b"\x91" * 5000 + b"\x00"
+    # an announced 4-billion-element array in 20 bytes
+    bomb = b"\x84\xa1v\x01\xa2id\x01\xa2ok\xc3\xa6result\xdd\xff\xff\xff\xff"
+    huge = b"\x84\xa1v\x01\xa2id\x01\xa2ok\xc3\xa6result\xc6" + (60 << 20).to_bytes(4, "big")
+    huge += b"\x00" * (60 << 20)
+    for frames, text in (([nested], "nested deeper"), ([bomb], "announces"), ([huge], None)):
+        robot = FakeRobot(lk, frames)
+        try:
+            code, err, rss_kb = _run_station(lk, robot.port, "session", "list")
+        finally:
+            robot.close()
+        lines = [ln for ln in err.splitlines() if ln.strip()]
+        assert len(lines) == 1 and "Traceback" not in err, err
+        assert code in (1, 3), (code, err)
+        if text is not None:
+            assert text in err and "bad_reply" in err, err
+        else:  # larger than the station accepts: ZeroMQ drops it from the first reply on
+            assert code == 3, err
+        # memory stays bounded: a station alone peaks around 100 MB; the 60 MiB reply
+        # would add at least its own size (and more, decoded)
+        assert rss_kb < 200_000, (rss_kb, err)
+
+
+def _keys_only(lk: RobotLink, root: Path) -> None:
+    """A RobotLink's keys and station config, with no robotd (the fake robot stands in)."""
+    from tests.conftest import robotd, station
+
+    lk.root, lk.state = root, root / "robot"
+    lk.station_keys, lk.data = root / "station-keys", root / "data"
+    assert robotd("keys", "init", "--sim", "--state-dir", str(lk.state)).returncode == 0
+    assert station("keys", "init", "--keys-dir", str(lk.station_keys)).returncode == 0
+    lk.config = root / "station.toml"
+    lk.config.write_text(
+        f'robot = "127.0.0.1"\nrobot_key = "{lk.state / "keys" / "robot.key"}"\n'
+        f'keys_dir = "{lk.station_keys}"\ndata_dir = "{lk.data}"\n'
+    )
+    lk.env = cli_env()
+    lk.env["ODOMLAB_STATION_CONFIG"] = str(lk.config)
+
+
+def _run_station(lk: RobotLink, port: int, *args: str) -> tuple[int, str, int]:
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "station.cli", *args, "--control-port", str(port),
+         "--timeout", "3"],
+        stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, env=lk.env, cwd=REPO,
+    )  # fmt: skip
+    assert proc.stderr is not None
+    err = proc.stderr.read()
+    _pid, status, usage = os.wait4(proc.pid, 0)
+    proc.returncode = os.waitstatus_to_exitcode(status)
+    return proc.returncode, err.decode(), usage.ru_maxrss
+
+
+def test_link_errors_say_what_failed(tmp_path: Path) -> None:
+    lk = RobotLink.__new__(RobotLink)
+    _keys_only(lk, tmp_path)
+    port = free_port()  # nobody listens there
+    code, err, _ = _run_station(lk, port, "status")
+    assert code == 3 and "connection refused" in err and len(err.splitlines()) == 1, err
+    r = subprocess.run(
+        [sys.executable, "-m", "station.cli", "status", "--robot", "no-such-robot.invalid"],
+        capture_output=True, text=True, env=lk.env, timeout=60,
+    )  # fmt: skip
+    assert r.returncode == 3 and "cannot resolve" in r.stderr, r.stderr
+    assert len(r.stderr.splitlines()) == 1
+    # a robot with another key than the one pinned: connected, but the handshake fails
+    other = tmp_path / "other"
+    from shared.keys import init_keys
+
+    init_keys(other, "robot")
+    impostor = RobotLink.__new__(RobotLink)
+    impostor.state = other.parent / "impostor-state"
+    (impostor.state / "keys").mkdir(parents=True)
+    for name in ("robot.key", "robot.key_secret"):
+        (impostor.state / "keys" / name).write_bytes((other / name).read_bytes())
+    robot = FakeRobot(impostor, [b""])
+    try:
+        code, err, _ = _run_station(lk, robot.port, "session", "list")
+    finally:
+        robot.close()
+    assert code == 3 and "handshake failed" in err, err
