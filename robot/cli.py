@@ -38,6 +38,7 @@ def _config(args: argparse.Namespace) -> Config:
         ("bind", "bind"),
         ("control_port", "control_port"),
         ("telemetry_port", "telemetry_port"),
+        ("key_port", "key_port"),
     ):
         if getattr(args, flag, None) is not None:
             server[key] = getattr(args, flag)
@@ -92,6 +93,13 @@ def cmd_run(args: argparse.Namespace) -> int:
                 file=sys.stderr,
             )
         extra.append(ControlServer(daemon, insecure=args.insecure).serve)
+        srv = cfg.server
+        if not args.insecure and srv.key_port:
+            from robot.key_server import KeyServer
+            from robot.server import robot_keys
+
+            public, _secret = robot_keys(daemon)
+            extra.append(KeyServer(public, srv.bind, srv.key_port, srv.max_peers).serve)
     return asyncio.run(
         daemon.run(record_label=args.record, duration_s=args.duration, drive=drive, extra=extra)
     )
@@ -123,7 +131,9 @@ def cmd_keys(args: argparse.Namespace) -> int:
         write_atomic(dest, public_key_file(key))
         print(f"authorized {key.decode()} ({fingerprint(key)}) as {dest}")
     else:
-        print(load_public(cfg.keys_dir / "robot.key").decode())
+        key = load_public(cfg.keys_dir / "robot.key")
+        print(key.decode())
+        print(fingerprint(key), file=sys.stderr)  # what station keys pin shows
     return 0
 
 
@@ -232,6 +242,7 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--bind", help="address for the control link (overrides server.bind)")
     run.add_argument("--control-port", type=int, help="overrides server.control_port")
     run.add_argument("--telemetry-port", type=int, help="overrides server.telemetry_port")
+    run.add_argument("--key-port", type=int, help="overrides server.key_port (0: off)")
     run.set_defaults(func=cmd_run)
 
     keys = sub.add_parser("keys", help="the robot's CurveZMQ keys")

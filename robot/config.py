@@ -189,6 +189,7 @@ class ServerConfig(_Strict):
     authorized_keys_dir: str = ""  # station public keys; empty: <state_dir>/authorized_keys
     heartbeat_s: Annotated[float, msgspec.Meta(gt=0, le=60)] = 1.0
     max_peers: Annotated[int, msgspec.Meta(ge=1, le=10_000)] = 64  # connections per socket
+    key_port: Annotated[int, msgspec.Meta(ge=0, le=65535)] = 7713  # public key for pinning; 0: off
 
 
 class Config(_Strict):

@@ -34,6 +34,7 @@ def add_link_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--robot", help="the robot's address")
     p.add_argument("--control-port", type=int)
     p.add_argument("--telemetry-port", type=int)
+    p.add_argument("--key-port", type=int, help="robotd's key port (station keys pin)")
     p.add_argument("--robot-key", help="the robot's public key file (pinned)")
     p.add_argument("--keys-dir", help="folder of station.key / station.key_secret")
     p.add_argument("--timeout", type=float, dest="timeout_s", help="seconds to wait for a reply")
@@ -43,7 +44,15 @@ def add_link_args(p: argparse.ArgumentParser) -> None:
 
 
 def station_config(args: argparse.Namespace) -> StationConfig:
-    keys = ("robot", "control_port", "telemetry_port", "robot_key", "keys_dir", "timeout_s")
+    keys = (
+        "robot",
+        "control_port",
+        "telemetry_port",
+        "key_port",
+        "robot_key",
+        "keys_dir",
+        "timeout_s",
+    )
     overrides = {k: getattr(args, k, None) for k in keys}
     if getattr(args, "data_dir", None) is not None:
         overrides["data_dir"] = str(args.data_dir)
@@ -107,9 +116,51 @@ def cmd_keys(args: argparse.Namespace) -> int:
         print(f"station key pair: {public} (public), {secret} (secret)")
         print(f"on the robot, authorize it with: robotd keys authorize {public}")
         print(f"and pin the robot's key here: copy its robot.key to {cfg.robot_key_path}")
+    elif args.keys_command == "pin":
+        return _pin(args, cfg)
     else:
         print(load_public(cfg.keys_path / "station.key").decode())
     return 0
+
+
+def _pin(args: argparse.Namespace, cfg: StationConfig) -> int:
+    """Fetch the robot's key, show its fingerprint, pin it once the operator agrees."""
+    from shared.keys import fingerprint
+    from station.key_pin import fetch_robot_key, pin
+
+    host = args.host or cfg.robot
+    key = fetch_robot_key(host, cfg.key_port)
+    print(f"robot {host} offers the key {fingerprint(key)}")
+    print("compare it with what `robotd keys show` prints on the robot")
+    if not args.yes:
+        if not sys.stdin.isatty():
+            raise ValueError(
+                "keys pin: no terminal to confirm on: check the fingerprint, add --yes"
+            )
+        if input("pin this key? [y/N] ").strip().lower() not in ("y", "yes"):
+            print("not pinned")
+            return 1
+    print(pin(cfg.robot_key_path, key, force=args.force))
+    return 0
+
+
+def cmd_doctor(args: argparse.Namespace) -> int:
+    """Check keys, address, port, robot key and authorization; the fix for what fails."""
+    from station.doctor import run_checks
+
+    checks = run_checks(station_config(args))
+    if not console.is_terminal:  # one line a check, whole (a table would wrap them)
+        for c in checks:
+            fix = f" -> fix: {c.fix}" if c.fix else ""
+            print(f"{c.what}: {'ok' if c.ok else 'FAIL'}: {c.detail}{fix}")
+        return 0 if all(c.ok for c in checks) else 1
+    t = Table(title="station doctor")
+    for col in ("check", "", "detail", "fix"):
+        t.add_column(col)
+    for c in checks:
+        t.add_row(c.what, "[green]ok[/]" if c.ok else "[red]FAIL[/]", c.detail, c.fix)
+    console.print(t)
+    return 0 if all(c.ok for c in checks) else 1
 
 
 def cmd_status(args: argparse.Namespace) -> int:
@@ -471,11 +522,18 @@ def build_parser() -> argparse.ArgumentParser:
 
     keys = sub.add_parser("keys", help="the station's CurveZMQ keys")
     ksub = keys.add_subparsers(dest="keys_command", required=True)
-    for name, text in (("init", "make the station's key pair"), ("show", "print the public key")):
+    for name, text in (
+        ("init", "make the station's key pair"),
+        ("show", "print the public key"),
+        ("pin", "fetch the robot's public key, show its fingerprint, pin it (as ssh does)"),
+    ):
         k = ksub.add_parser(name, help=text)
         add_link_args(k)
-        if name == "init":
-            k.add_argument("--force", action="store_true", help="replace an existing key pair")
+        if name in ("init", "pin"):
+            k.add_argument("--force", action="store_true", help="replace an existing key")
+        if name == "pin":
+            k.add_argument("host", nargs="?", metavar="HOST", help="the robot (default: --robot)")
+            k.add_argument("--yes", action="store_true", help="pin without asking")
     keys.set_defaults(func=cmd_keys)
 
     st = sub.add_parser("status", help="the robot's live telemetry")
@@ -483,6 +541,12 @@ def build_parser() -> argparse.ArgumentParser:
     st.add_argument("--watch", action="store_true", help="keep updating (Ctrl-C to stop)")
     st.add_argument("--json", action="store_true", help="JSON (one object a line with --watch)")
     st.set_defaults(func=cmd_status)
+
+    doc = sub.add_parser(
+        "doctor", help="check keys, address, robot key, authorization; say the fix"
+    )
+    add_link_args(doc)
+    doc.set_defaults(func=cmd_doctor)
 
     es = sub.add_parser("estop", help="latch the robot's e-stop (kept across restarts), or release")
     add_link_args(es)

@@ -6,6 +6,7 @@
     robot = "192.168.4.1"             # the robot's address
     control_port = 7711
     telemetry_port = 7712
+    key_port = 7713                   # where station keys pin fetches the robot's key
     robot_key = "~/.config/odomlab/robot.key"   # pinned public key of the robot
     keys_dir = "~/.config/odomlab"    # station.key / station.key_secret
     data_dir = "~/odomlab-data"       # where pulled sessions are unpacked
@@ -27,6 +28,7 @@ class StationConfig(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
     robot: str = "127.0.0.1"
     control_port: Annotated[int, msgspec.Meta(ge=1, le=65535)] = 7711
     telemetry_port: Annotated[int, msgspec.Meta(ge=1, le=65535)] = 7712
+    key_port: Annotated[int, msgspec.Meta(ge=1, le=65535)] = 7713  # robotd's key for pinning
     robot_key: str = str(DEFAULT_DIR / "robot.key")
     keys_dir: str = str(DEFAULT_DIR)
     data_dir: str = "~/odomlab-data"

@@ -142,6 +142,7 @@ class RobotLink:
         self.state = root / "robot"
         self.control_port = free_port()
         self.telemetry_port = free_port()
+        self.key_port = free_port()
         self.station_keys = root / "station-keys"
         self.data = root / "data"
         r = robotd("keys", "init", "--sim", "--state-dir", str(self.state))
@@ -180,6 +181,8 @@ class RobotLink:
                 str(self.control_port),
                 "--telemetry-port",
                 str(self.telemetry_port),
+                "--key-port",
+                str(self.key_port),
                 *extra_args,
             ],
             stdout=self.log,

@@ -225,12 +225,7 @@ def test_latched_estop_survives_kill_and_restart(link: RobotLink) -> None:
     r = lk.station("estop")
     assert r.returncode == 0 and "E-STOP latched" in r.stdout, r.stderr
     lk.proc.kill()
-    lk.proc.wait()
-    lk.log.close()
-    lk.log = open(lk.root / "robotd.log", "a")  # noqa: SIM115 (closed by stop())
-    lk.proc = subprocess.Popen(lk.proc.args, stdout=lk.log, stderr=subprocess.STDOUT,
-                               text=True, env=cli_env())  # fmt: skip
-    lk.wait_ready()
+    restart(lk)
     with lk.client() as c:  # type: ignore[attr-defined]
         assert c.call("status")["drive"]["estop"] is True
         with pytest.raises(RobotError) as err:
@@ -240,6 +235,16 @@ def test_latched_estop_survives_kill_and_restart(link: RobotLink) -> None:
         assert r.returncode == 0, r.stderr
         assert c.call("drive", linear=0.2, angular=0.0)["estop"] is False
         c.call("stop")
+
+
+def restart(lk: RobotLink) -> None:
+    """Start a (killed) RobotLink's robotd again on the same state dir and ports."""
+    lk.proc.wait()
+    lk.log.close()
+    lk.log = open(lk.root / "robotd.log", "a")  # noqa: SIM115 (closed by stop())
+    lk.proc = subprocess.Popen(lk.proc.args, stdout=lk.log, stderr=subprocess.STDOUT,
+                               text=True, env=cli_env())  # fmt: skip
+    lk.wait_ready()
 
 
 def _limit_fds(n: int) -> None:
