@@ -124,3 +124,45 @@ def test_deadman_stops_within_deadman_time_of_last_command() -> None:
     # nothing moved the motors again after the stop
     assert all(c[1] == 0.0 and c[2] == 0.0 for c in after if c[0] >= stop[0])
     assert a.state().deadman and a.deadman_trips == 1
+
+
+def test_track_limit_at_every_corner_and_through_every_ramp() -> None:
+    """(0.5 m/s, 2.5 rad/s) on 0.36 m tracks mixes to 0.95 m/s: above the 0.8 m/s limit."""
+    cfg = DriveConfig()  # the defaults the issue measured
+    limit = 0.8
+    corners = [
+        (sv * cfg.max_linear, sw * cfg.max_angular) for sv in (-1, 0, 1) for sw in (-1, 0, 1)
+    ]
+    for start in corners:
+        for target in corners:
+            m = RecordingMotors()
+            a = DriveArbiter(cfg, m, 0, max_track_speed=limit)
+            t = 0
+            for _ in range(150):  # reach ``start``, then ramp to ``target`` (axes ramp apart)
+                t += 10_000_000
+                a.command(*start, t)
+            for _ in range(150):
+                t += 10_000_000
+                a.command(*target, t)
+            peak = max(max(abs(left), abs(right)) for _t, left, right in m.calls)
+            assert peak <= limit + 1e-9, (start, target, peak)
+            if target != (0.0, 0.0):  # scaled along its curvature, not stopped
+                s = a.state()
+                assert max(abs(s.left), abs(s.right)) == pytest.approx(
+                    min(limit, abs(target[0]) + 0.5 * cfg.track_width * abs(target[1]))
+                )
+
+
+def test_deadman_needs_a_stop_before_driving_again() -> None:
+    from robot.arbiter import DeadmanStopped
+
+    a = DriveArbiter(DriveConfig(deadman_s=0.5), RecordingMotors(), 0)
+    a.command(0.3, 0.0, 0)
+    a.update(600_000_000)
+    assert a.state().deadman and a.stopped
+    with pytest.raises(DeadmanStopped):
+        a.command(0.3, 0.0, 610_000_000)  # the stale stream of a station that froze
+    assert a.stopped
+    a.stop(620_000_000)
+    a.command(0.3, 0.0, 630_000_000)
+    assert a.state().linear > 0

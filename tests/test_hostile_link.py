@@ -445,3 +445,41 @@ def test_link_errors_say_what_failed(tmp_path: Path) -> None:
     finally:
         robot.close()
     assert code == 3 and "handshake failed" in err, err
+
+
+def test_serving_loop_failures_recreate_the_sockets_then_fault(tmp_path: Path) -> None:
+    """A failing serving loop is logged and retried on fresh sockets; then the daemon faults."""
+    import asyncio
+
+    from robot.config import load_config
+    from robot.server import MAX_FAILURES, ControlServer
+
+    ports = {"control_port": free_port(), "telemetry_port": free_port()}
+    cfg = load_config(None, overrides={"state_dir": str(tmp_path), "server": ports})
+
+    class Daemon:  # what the server asks of the daemon here: its config and set_fault
+        def __init__(self) -> None:
+            self.cfg = cfg
+            self.faults: list[str] = []
+
+        def set_fault(self, why: str) -> None:
+            self.faults.append(why)
+
+    daemon = Daemon()
+    server = ControlServer(daemon, insecure=True)  # type: ignore[arg-type]
+    bound: list[bool] = []
+
+    async def broken(router: Any) -> None:
+        # the sockets are really bound again each time (the old ones let go of the port)
+        with socket.socket() as s:
+            bound.append(s.connect_ex(("127.0.0.1", ports["control_port"])) == 0)
+        raise RuntimeError("a bug in the serving loop")
+
+    async def idle(_pub: Any) -> None:
+        await asyncio.sleep(3600)
+
+    server._request_loop = broken  # type: ignore[method-assign]
+    server._telemetry_loop = idle  # type: ignore[method-assign]
+    asyncio.run(asyncio.wait_for(server.serve(), 60))
+    assert len(bound) == MAX_FAILURES + 1 and all(bound), bound
+    assert daemon.faults and "failed" in daemon.faults[0]
