@@ -110,6 +110,7 @@ class Daemon:
         self._exit_code = 0
         self.stats = SessionStats()
         self.last_error = ""
+        self.durability_error = ""  # while set, records are written but not yet made durable
         # One sampler for the daemon's life: while idle the monitor drains it,
         # so sensor rates and health are known before a session starts.
         self.sampler = Sampler(
@@ -339,11 +340,11 @@ class Daemon:
                 if not failing:
                     log.error("durability step failed (retrying every %g s): %s", SYNC_RETRY_S, e)
                 failing, delay = True, SYNC_RETRY_S
-                self.last_error = f"durability step failing: {e}"
+                self.durability_error = str(e)
                 continue
             if failing:
                 log.warning("durability step works again")
-                self.last_error = ""
+                self.durability_error = ""
             failing, delay = False, self.cfg.session.durable_interval_s
 
     # -- drive ------------------------------------------------------------------------
@@ -352,7 +353,10 @@ class Daemon:
         """The operator's e-stop: latched now and across restarts until ``release_estop``."""
         self.arbiter.estop(self.clock.now_ns())
         stamp = time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())
-        write_atomic(self._estop_file, f"latched by the station at {stamp}\n".encode())
+        try:
+            write_atomic(self._estop_file, f"latched by the station at {stamp}\n".encode())
+        except OSError as e:  # latched all the same; only a restart would forget it
+            log.error("e-stop latched, but not kept across a restart: %s: %s", self._estop_file, e)
 
     def release_estop(self) -> None:
         self._estop_file.unlink(missing_ok=True)

@@ -79,6 +79,8 @@ def build_telemetry(daemon: Daemon, seq: int) -> Telemetry:
             pose = msgspec.structs.replace(pose, age_s=(daemon.clock.now_ns() - pose.t_ns) / 1e9)
         warnings.extend(daemon.live_pose.warnings())
     session = session_telemetry(daemon)
+    if daemon.durability_error:
+        warnings.append(f"durability step failing (retrying): {daemon.durability_error}")
     if session.last_error:
         warnings.append(f"recording stopped: {session.last_error}")
     return Telemetry(
