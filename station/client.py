@@ -129,7 +129,8 @@ class RobotClient:
         start = time.monotonic()
         while not sock.poll(round(min(timeout, DIAGNOSE_AFTER_S) * 1000)):
             waited = time.monotonic() - start
-            if waited >= DIAGNOSE_AFTER_S:
+            # (never for a poll without waiting, as teleop's loop does 20 times a second)
+            if timeout > 0 and (waited >= DIAGNOSE_AFTER_S or waited >= timeout):
                 why = watch.diagnose(final=waited >= timeout)
                 if why is not None:
                     raise RobotUnreachable(f"{self.cfg.robot}:{port}: {why}")
@@ -141,7 +142,11 @@ class RobotClient:
 
     def send(self, op: str, **args: Any) -> int:
         req_id = next(self._ids)
-        self.sock.send(request(req_id, op, **args))
+        try:  # never block: a DEALER whose handshake was refused has no peer to queue for
+            self.sock.send(request(req_id, op, **args), flags=zmq.NOBLOCK)
+        except zmq.Again:
+            why = self.watch.diagnose(final=True) or "the request cannot be queued"
+            raise RobotUnreachable(f"{self.cfg.robot}:{self.cfg.control_port}: {why}") from None
         return req_id
 
     def recv(self, timeout_s: float | None = None) -> tuple[Reply, list[bytes]]:

@@ -77,8 +77,10 @@ class LinkWatch:
                 self.auth_refused = True
             elif e in (zmq.EVENT_HANDSHAKE_FAILED_PROTOCOL, zmq.EVENT_HANDSHAKE_FAILED_NO_DETAIL):
                 self.handshake_failed = True
-            elif e == zmq.EVENT_DISCONNECTED and self.connected and not self.handshake_ok:
-                self.handshake_failed = True  # the robot hung up during the handshake
+            elif e == zmq.EVENT_DISCONNECTED:
+                if self.connected and not self.handshake_ok:
+                    self.handshake_failed = True  # the robot hung up during the handshake
+                self.connected = self.handshake_ok = False  # down: what follows says why
             elif e == zmq.EVENT_CONNECT_RETRIED:
                 self.retries += 1
 

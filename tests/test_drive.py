@@ -480,7 +480,7 @@ def test_bad_pattern_script_scale_and_dead_link_are_one_line_errors(tmp_path: Pa
     _one_line_error(runs[1], 2, "bad.toml: not valid TOML")
     _one_line_error(runs[2], 2, "segments[0].duration: must be > 0")
     _one_line_error(runs[3], 2, "--speed-scale must be > 0")
-    _one_line_error(runs[4], 3, "no reply from 127.0.0.1")
+    _one_line_error(runs[4], 3, "connection refused")
 
 
 def test_sigstop_and_sigcont_of_teleop_do_not_resume_motion(

@@ -216,8 +216,12 @@ def test_revoked_key_is_cut_off_and_malformed_files_are_ignored(link: RobotLink)
     for name in ("broken.key", "secret.key"):
         (authorized / name).unlink()
     (authorized / "station.key").write_bytes((lk.station_keys / "station.key").read_bytes())
-    with lk.client() as c:  # type: ignore[attr-defined]
-        assert wait_for(lambda: _answers(c), 15)
+
+    def answers() -> bool:  # a fresh station each time: one refused before the reload stays so
+        with lk.client() as c:  # type: ignore[attr-defined]
+            return _answers(c)
+
+    assert wait_for(answers, 20)
 
 
 def test_latched_estop_survives_kill_and_restart(link: RobotLink) -> None:
@@ -305,7 +309,7 @@ def test_descriptor_flood_under_a_low_ulimit(tmp_path: Path) -> None:
 def _answers(c: Any) -> bool:
     try:
         return bool(c.call("status", timeout_s=1.0)["v"] == PROTOCOL_VERSION)
-    except RobotTimeout:
+    except RobotTimeout:  # (RobotUnreachable too)
         return False
 
 

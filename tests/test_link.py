@@ -233,7 +233,8 @@ def test_killing_the_daemon_is_noticed_by_the_station(robot_link: RobotLink) -> 
         with pytest.raises(RobotTimeout):
             c.call("status", timeout_s=1.0)
     r = robot_link.station("status", "--timeout", "1")
-    assert r.returncode == 3 and "no telemetry" in r.stderr and "Traceback" not in r.stderr
+    # said as what it is: nothing listens there any more
+    assert r.returncode == 3 and "connection refused" in r.stderr and "Traceback" not in r.stderr
 
 
 def test_live_pose_in_the_telemetry(robot_link: RobotLink) -> None:
