@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import contextlib
 import json
-import os
 import random
 import resource
 import socket
@@ -368,27 +367,30 @@ class FakeRobot:
 def test_fake_robot_nested_and_oversized_replies(tmp_path: Path) -> None:
     lk = RobotLink.__new__(RobotLink)
     _keys_only(lk, tmp_path)
-    nested = b"\x84\xa1v\x01\xa2id\x01\xa2ok\xc3\xa6result" + b"\x91" * 5000 + b"\x00"
-    # an announced 4-billion-element array in 20 bytes
-    bomb = b"\x84\xa1v\x01\xa2id\x01\xa2ok\xc3\xa6result\xdd\xff\xff\xff\xff"
-    huge = b"\x84\xa1v\x01\xa2id\x01\xa2ok\xc3\xa6result\xc6" + (60 << 20).to_bytes(4, "big")
-    huge += b"\x00" * (60 << 20)
-    for frames, text in (([nested], "nested deeper"), ([bomb], "announces"), ([huge], None)):
+    head = b"\x84\xa1v\x01\xa2id\x01\xa2ok\xc3\xa6result"  # {"v": 1, "id": 1, "ok": true, ...
+    nested = head + b"\x91" * 5000 + b"\x00"
+    bomb = head + b"\xdd\xff\xff\xff\xff"  # an announced 4-billion-element array, in 20 bytes
+    huge = head + b"\xc6" + (100 << 20).to_bytes(4, "big") + b"\x00" * (100 << 20)
+    runs = {}
+    for name, frames in (("empty", [head + b"\x90"]), ("nested", [nested]), ("bomb", [bomb]),
+                         ("huge", [huge])):  # fmt: skip
         robot = FakeRobot(lk, frames)
         try:
-            code, err, rss_kb = _run_station(lk, robot.port, "session", "list")
+            runs[name] = _run_station(lk, robot.port, "session", "list")
         finally:
             robot.close()
+    assert runs["empty"][0] == 0, runs["empty"]
+    base_kb = runs["empty"][2]
+    for name, text in (("nested", "nested deeper"), ("bomb", "announces"), ("huge", None)):
+        code, err, rss_kb = runs[name]
         lines = [ln for ln in err.splitlines() if ln.strip()]
         assert len(lines) == 1 and "Traceback" not in err, err
-        assert code in (1, 3), (code, err)
         if text is not None:
-            assert text in err and "bad_reply" in err, err
-        else:  # larger than the station accepts: ZeroMQ drops it from the first reply on
+            assert code == 1 and text in err and "bad_reply" in err, err
+        else:  # larger than the station accepts: ZeroMQ drops it, from the first reply on
             assert code == 3, err
-        # memory stays bounded: a station alone peaks around 100 MB; the 60 MiB reply
-        # would add at least its own size (and more, decoded)
-        assert rss_kb < 200_000, (rss_kb, err)
+        # memory stays bounded: the 100 MiB reply would add at least its own size
+        assert rss_kb < base_kb + 32_000, (name, rss_kb, base_kb)
 
 
 def _keys_only(lk: RobotLink, root: Path) -> None:
@@ -409,16 +411,26 @@ def _keys_only(lk: RobotLink, root: Path) -> None:
 
 
 def _run_station(lk: RobotLink, port: int, *args: str) -> tuple[int, str, int]:
+    """(exit code, stderr, peak RSS in kB) of one station command against ``port``.
+
+    The peak is the station's own (VmHWM of its address space, which exec made new);
+    a fork's rusage would count this test's memory too.
+    """
     proc = subprocess.Popen(
         [sys.executable, "-m", "station.cli", *args, "--control-port", str(port),
          "--timeout", "3"],
         stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, env=lk.env, cwd=REPO,
     )  # fmt: skip
+    peak = 0
+    status = Path(f"/proc/{proc.pid}/status")
+    while proc.poll() is None:
+        with contextlib.suppress(OSError):
+            for line in status.read_text().splitlines():
+                if line.startswith("VmHWM:"):
+                    peak = max(peak, int(line.split()[1]))
+        time.sleep(0.02)
     assert proc.stderr is not None
-    err = proc.stderr.read()
-    _pid, status, usage = os.wait4(proc.pid, 0)
-    proc.returncode = os.waitstatus_to_exitcode(status)
-    return proc.returncode, err.decode(), usage.ru_maxrss
+    return proc.returncode, proc.stderr.read().decode(), peak
 
 
 def test_link_errors_say_what_failed(tmp_path: Path) -> None:
