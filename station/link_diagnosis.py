@@ -61,7 +61,6 @@ class LinkWatch:
         self.handshake_ok = False
         self.auth_refused = False
         self.handshake_failed = False
-        self.refused = False
         self.retries = 0
 
     def _drain(self) -> None:
