@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import contextlib
 import logging
 import sys
 from pathlib import Path
@@ -37,6 +38,7 @@ def _config(args: argparse.Namespace) -> Config:
         ("bind", "bind"),
         ("control_port", "control_port"),
         ("telemetry_port", "telemetry_port"),
+        ("key_port", "key_port"),
     ):
         if getattr(args, flag, None) is not None:
             server[key] = getattr(args, flag)
@@ -72,6 +74,16 @@ def _add_drive_args(p: argparse.ArgumentParser) -> None:
     )
 
 
+def raise_fd_limit() -> None:
+    """Soft file-descriptor limit up to the hard one (systemd's unit sets LimitNOFILE)."""
+    import resource
+
+    soft, hard = resource.getrlimit(resource.RLIMIT_NOFILE)
+    if soft != hard:
+        with contextlib.suppress(ValueError, OSError):
+            resource.setrlimit(resource.RLIMIT_NOFILE, (hard, hard))
+
+
 def cmd_run(args: argparse.Namespace) -> int:
     from robot.clock import MonotonicClock
     from robot.daemon import Daemon
@@ -79,6 +91,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     from robot.rig import build_rig
 
     cfg = _config(args)
+    raise_fd_limit()
     rig = build_rig(cfg, MonotonicClock())
     daemon = Daemon(cfg, rig)
     drive = make_drive_source(
@@ -95,13 +108,21 @@ def cmd_run(args: argparse.Namespace) -> int:
                 file=sys.stderr,
             )
         extra.append(ControlServer(daemon, insecure=args.insecure).serve)
+        srv = cfg.server
+        if not args.insecure and srv.key_port:
+            from robot.key_server import KeyServer
+            from robot.server import robot_keys
+
+            public, _secret = robot_keys(daemon)
+            extra.append(KeyServer(public, srv.bind, srv.key_port, srv.max_peers).serve)
     return asyncio.run(
         daemon.run(record_label=args.record, duration_s=args.duration, drive=drive, extra=extra)
     )
 
 
 def cmd_keys(args: argparse.Namespace) -> int:
-    from shared.keys import init_keys, load_public
+    from shared.atomic import write_atomic
+    from shared.keys import fingerprint, holds_secret, init_keys, load_public, public_key_file
 
     cfg = _config(args)
     if args.keys_command == "init":
@@ -111,13 +132,23 @@ def cmd_keys(args: argparse.Namespace) -> int:
         print("authorize a station with: robotd keys authorize STATION.key")
     elif args.keys_command == "authorize":
         key = load_public(args.key)  # refuses anything that is not a key file
-        cfg.authorized_keys_dir.mkdir(parents=True, exist_ok=True)
+        if holds_secret(args.key):
+            raise KeyFileError(
+                f"{args.key}: holds a SECRET key; authorize the station's public .key file "
+                "(the secret never leaves the station)"
+            )
         name = args.name or args.key.name
-        dest = cfg.authorized_keys_dir / (name if name.endswith(".key") else f"{name}.key")
-        dest.write_text(args.key.read_text())
-        print(f"authorized {key.decode()} as {dest}")
+        name = name if name.endswith(".key") else f"{name}.key"
+        if Path(name).name != name or name.startswith(".") or "\x00" in name:
+            raise KeyFileError(f"--name {name!r}: must be a plain file name (no folders, no dot)")
+        cfg.authorized_keys_dir.mkdir(parents=True, exist_ok=True)
+        dest = cfg.authorized_keys_dir / name
+        write_atomic(dest, public_key_file(key))
+        print(f"authorized {key.decode()} ({fingerprint(key)}) as {dest}")
     else:
-        print(load_public(cfg.keys_dir / "robot.key").decode())
+        key = load_public(cfg.keys_dir / "robot.key")
+        print(key.decode())
+        print(fingerprint(key), file=sys.stderr)  # what station keys pin shows
     return 0
 
 
@@ -226,6 +257,7 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--bind", help="address for the control link (overrides server.bind)")
     run.add_argument("--control-port", type=int, help="overrides server.control_port")
     run.add_argument("--telemetry-port", type=int, help="overrides server.telemetry_port")
+    run.add_argument("--key-port", type=int, help="overrides server.key_port (0: off)")
     run.set_defaults(func=cmd_run)
 
     keys = sub.add_parser("keys", help="the robot's CurveZMQ keys")

@@ -55,6 +55,11 @@ def add_link_args(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--telemetry-port", type=int, help="the robot's telemetry port (default: config, else 7712)"
     )
+    p.add_argument(
+        "--key-port",
+        type=int,
+        help="robotd's plain-text key port, for station keys pin (default: config, else 7713)",
+    )
     p.add_argument("--robot-key", help="the robot's public key file (pinned)")
     add_keys_dir(p)
     p.add_argument(
@@ -75,7 +80,15 @@ def add_keys_dir(p: argparse.ArgumentParser) -> None:
 def station_config(args: argparse.Namespace) -> StationConfig:
     from station.config import load_station_config
 
-    keys = ("robot", "control_port", "telemetry_port", "robot_key", "keys_dir", "timeout_s")
+    keys = (
+        "robot",
+        "control_port",
+        "telemetry_port",
+        "key_port",
+        "robot_key",
+        "keys_dir",
+        "timeout_s",
+    )
     overrides = {k: getattr(args, k, None) for k in keys}
     if getattr(args, "data_dir", None) is not None:
         overrides["data_dir"] = str(args.data_dir)
@@ -168,15 +181,60 @@ def cmd_keys(args: argparse.Namespace) -> int:
         print(f"station key pair: {public} (public), {secret} (secret)")
         print(f"on the robot, authorize it with: robotd keys authorize {public}")
         print(f"and pin the robot's key here: copy its robot.key to {cfg.robot_key_path}")
+    elif args.keys_command == "pin":
+        return _pin(args, cfg)
     else:
         print(load_public(cfg.keys_path / "station.key").decode())
     return 0
+
+
+def _pin(args: argparse.Namespace, cfg: StationConfig) -> int:
+    """Fetch the robot's key, show its fingerprint, pin it once the operator agrees."""
+    from shared.keys import fingerprint
+    from station.key_pin import fetch_robot_key, pin
+
+    host = args.host or cfg.robot
+    key = fetch_robot_key(host, cfg.key_port)
+    print(f"robot {host} offers the key {fingerprint(key)}")
+    print("compare it with what `robotd keys show` prints on the robot")
+    if not args.yes:
+        if not sys.stdin.isatty():
+            raise ValueError(
+                "keys pin: no terminal to confirm on: check the fingerprint, add --yes"
+            )
+        if input("pin this key? [y/N] ").strip().lower() not in ("y", "yes"):
+            print("not pinned")
+            return 1
+    print(pin(cfg.robot_key_path, key, force=args.force))
+    return 0
+
+
+def cmd_doctor(args: argparse.Namespace) -> int:
+    """Check keys, address, port, robot key and authorization; the fix for what fails."""
+    from rich.table import Table
+
+    from station.doctor import run_checks
+
+    checks = run_checks(station_config(args))
+    if not console.is_terminal:  # one line a check, whole (a table would wrap them)
+        for c in checks:
+            fix = f" -> fix: {c.fix}" if c.fix else ""
+            print(f"{c.what}: {'ok' if c.ok else 'FAIL'}: {c.detail}{fix}")
+        return 0 if all(c.ok for c in checks) else 1
+    t = Table(title="station doctor")
+    for col in ("check", "", "detail", "fix"):
+        t.add_column(col)
+    for c in checks:
+        t.add_row(c.what, "[green]ok[/]" if c.ok else "[red]FAIL[/]", c.detail, c.fix)
+    console.print(t)
+    return 0 if all(c.ok for c in checks) else 1
 
 
 def cmd_status(args: argparse.Namespace) -> int:
     import msgspec
     from rich.live import Live
 
+    from station.client import RobotTimeout
     from station.telemetry_view import telemetry_table
 
     with connect(args) as client:
@@ -187,12 +245,46 @@ def cmd_status(args: argparse.Namespace) -> int:
             console.print(telemetry_table(client.telemetry(timeout_s=client.cfg.timeout_s)))
             return 0
         with Live(console=console, auto_refresh=False) as live:
+            lost = False
             while True:
-                t = client.telemetry(timeout_s=client.cfg.timeout_s)
+                try:  # the robot sends >= 5 Hz: a second without telemetry is a lost link
+                    t = client.telemetry(timeout_s=WATCH_LOST_S)
+                except RobotTimeout:
+                    if not lost:
+                        lost = True
+                        if args.json:
+                            print(json.dumps({"link": "lost"}), flush=True)
+                        else:
+                            live.update(_link_lost(client.cfg.robot), refresh=True)
+                    client.reset_telemetry()  # reconnect afresh (robotd may have restarted)
+                    continue
+                lost = False
                 if args.json:
                     print(msgspec.json.encode(t).decode(), flush=True)
                 else:
                     live.update(telemetry_table(t, title=f"robot {client.cfg.robot}"), refresh=True)
+
+
+#: ``status --watch`` says "link lost" after this long without telemetry.
+WATCH_LOST_S = 1.0
+
+
+def _link_lost(robot: str) -> Any:
+    from rich.text import Text
+
+    return Text(f"robot {robot}: LINK LOST (no telemetry for 1 s); reconnecting…", style="bold red")
+
+
+def cmd_estop(args: argparse.Namespace) -> int:
+    """Latch the e-stop (it survives a robotd restart), or release it."""
+    with connect(args) as client:
+        if args.action == "release":
+            client.call("release")
+            print("e-stop released: the robot may drive again")
+        else:
+            client.call("estop")
+            print("E-STOP latched (kept across robotd restarts): `station estop release` to drive")
+    return 0
 
 
 def cmd_session(args: argparse.Namespace) -> int:
@@ -598,14 +690,22 @@ def build_parser(only: str | None = None) -> argparse.ArgumentParser:
 
     keys = sub.add_parser("keys", help="the station's CurveZMQ keys")
     ksub = keys.add_subparsers(dest="keys_command", required=True)
-    for name, text in (("init", "make the station's key pair"), ("show", "print the public key")):
+    for name, text in (
+        ("init", "make the station's key pair"),
+        ("show", "print the public key"),
+        ("pin", "fetch the robot's public key, show its fingerprint, pin it (as ssh does)"),
+    ):
         k = ksub.add_parser(name, help=text)
-        k.add_argument(  # the keys commands use no network: only where the keys are
+        k.add_argument(
             "--config", type=Path, help="station config (default ~/.config/odomlab/station.toml)"
         )
         add_keys_dir(k)
-        if name == "init":
-            k.add_argument("--force", action="store_true", help="replace an existing key pair")
+        if name in ("init", "pin"):
+            k.add_argument("--force", action="store_true", help="replace an existing key")
+        if name == "pin":  # the one keys command that uses the network
+            k.add_argument("host", nargs="?", metavar="HOST", help="the robot (default: --robot)")
+            k.add_argument("--key-port", type=int, help="robotd's key port (default 7713)")
+            k.add_argument("--yes", action="store_true", help="pin without asking")
     keys.set_defaults(func=cmd_keys)
 
     st = sub.add_parser("status", help="the robot's live telemetry")
@@ -613,6 +713,17 @@ def build_parser(only: str | None = None) -> argparse.ArgumentParser:
     st.add_argument("--watch", action="store_true", help="keep updating (Ctrl-C to stop)")
     st.add_argument("--json", action="store_true", help="JSON (one object a line with --watch)")
     st.set_defaults(func=cmd_status)
+
+    doc = sub.add_parser(
+        "doctor", help="check keys, address, robot key, authorization; say the fix"
+    )
+    add_link_args(doc)
+    doc.set_defaults(func=cmd_doctor)
+
+    es = sub.add_parser("estop", help="latch the robot's e-stop (kept across restarts), or release")
+    add_link_args(es)
+    es.add_argument("action", nargs="?", choices=("latch", "release"), default="latch")
+    es.set_defaults(func=cmd_estop)
 
     ses = sub.add_parser("session", help="start, stop, list and inspect sessions on the robot")
     ssub = ses.add_subparsers(dest="session_command", required=True)

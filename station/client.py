@@ -4,6 +4,14 @@ CurveZMQ client on both sockets: our key pair, and the robot's public key
 pinned from the config (a robot with another key cannot answer). Requests
 carry ids, so several may be in flight (``send`` / ``recv``), which the
 pipelined archive download uses; ``call`` is the one-request convenience.
+
+Every limit is set before the socket connects, so it holds from the first
+reply: a frame larger than the protocol allows makes ZeroMQ drop the link,
+and a reply is bounded (depth, values) before it is decoded, so a hostile
+robot gets a one-line error, not a traceback or the station's memory. When no
+answer comes, the socket's own events (and, if need be, one plain TCP probe)
+say why: name not resolved, connection refused, no route or timeout, or
+connected but the handshake was refused (``station.link_diagnosis``).
 """
 
 from __future__ import annotations
@@ -17,7 +25,10 @@ import zmq
 from shared.keys import load_public, load_secret
 from shared.protocol import (
     MAX_CHUNK_BYTES,
+    MAX_REPLY_BYTES,
     TELEMETRY_TOPIC,
+    ErrorCode,
+    ProtocolError,
     Reply,
     Telemetry,
     decode_reply,
@@ -25,6 +36,7 @@ from shared.protocol import (
     request,
 )
 from station.config import StationConfig
+from station.link_diagnosis import LinkWatch, NameNotResolved, resolve
 
 
 class RobotError(RuntimeError):
@@ -40,6 +52,15 @@ class RobotTimeout(TimeoutError):
     """No answer in time: the robot is down, unreachable, or does not accept our key."""
 
 
+class RobotUnreachable(RobotTimeout):
+    """We know why there is no answer (refused, name not resolved, handshake refused)."""
+
+
+#: After this long without an answer the link's events are looked at to say why.
+DIAGNOSE_AFTER_S = 1.0
+#: Telemetry frames larger than this make ZeroMQ drop the link (a message is a few kB).
+MAX_TELEMETRY_BYTES = 1 << 20
+
 Keys = tuple[bytes, bytes, bytes]  # (our public, our secret, the robot's public)
 
 
@@ -51,8 +72,17 @@ def link_keys(cfg: StationConfig, insecure: bool) -> Keys | None:
     return public, secret, load_public(cfg.robot_key_path)
 
 
-def connect_socket(sock: zmq.Socket[Any], cfg: StationConfig, port: int, keys: Keys | None) -> None:
-    """Heartbeats, the Curve keys (the robot's pinned), and connect to the robot's ``port``."""
+def connect_socket(
+    sock: zmq.Socket[Any],
+    cfg: StationConfig,
+    port: int,
+    keys: Keys | None,
+    options: dict[int, int] | None = None,
+) -> None:
+    """``options`` (limits: set before connect, so they hold from the robot's first
+    message), heartbeats, the Curve keys (the robot's pinned), and connect to ``port``."""
+    for opt, value in (options or {}).items():
+        sock.setsockopt(opt, value)
     sock.setsockopt(zmq.LINGER, 0)
     sock.setsockopt(zmq.HEARTBEAT_IVL, 1000)
     sock.setsockopt(zmq.HEARTBEAT_TIMEOUT, 3000)
@@ -67,24 +97,42 @@ def connect_socket(sock: zmq.Socket[Any], cfg: StationConfig, port: int, keys: K
 class RobotClient:
     def __init__(self, cfg: StationConfig, *, insecure: bool = False) -> None:
         self.cfg = cfg
+        try:  # an unknown name: one line, at once (ZeroMQ would retry it for ever)
+            resolve(cfg.robot, cfg.control_port)
+        except NameNotResolved as e:
+            raise RobotUnreachable(str(e)) from None
         self.ctx = zmq.Context()
         self._keys = link_keys(cfg, insecure)
-        self.sock = self._socket(zmq.DEALER, cfg.control_port)
-        self.sock.setsockopt(zmq.MAXMSGSIZE, MAX_CHUNK_BYTES + 64 * 1024)
-        self.sock.setsockopt(zmq.RCVHWM, 0)
+        # a pull chunk is the largest frame; the reply beside it is bounded on its own
+        self.sock = self._socket(
+            zmq.DEALER,
+            cfg.control_port,
+            {zmq.MAXMSGSIZE: max(MAX_CHUNK_BYTES, MAX_REPLY_BYTES), zmq.RCVHWM: 0},
+        )
+        self.watch = LinkWatch(self.sock, cfg.robot, cfg.control_port)
         self._ids = itertools.count(1)
         self._sub: zmq.Socket[Any] | None = None
+        self._sub_watch: LinkWatch | None = None
 
-    def _socket(self, kind: int, port: int) -> zmq.Socket[Any]:
+    def _socket(self, kind: int, port: int, options: dict[int, int]) -> zmq.Socket[Any]:
         sock = self.ctx.socket(kind)
-        connect_socket(sock, self.cfg, port, self._keys)
+        connect_socket(sock, self.cfg, port, self._keys, options)
         return sock
 
     def close(self) -> None:
+        self.watch.close()
         self.sock.close(0)
+        self.reset_telemetry()
+        self.ctx.term()
+
+    def reset_telemetry(self) -> None:
+        """Drop the telemetry socket; the next ``telemetry()`` connects afresh."""
+        if self._sub_watch is not None:
+            self._sub_watch.close()
+            self._sub_watch = None
         if self._sub is not None:
             self._sub.close(0)
-        self.ctx.term()
+            self._sub = None
 
     def __enter__(self) -> RobotClient:
         return self
@@ -94,21 +142,44 @@ class RobotClient:
 
     # -- requests ---------------------------------------------------------------------
 
+    def _wait(
+        self, sock: zmq.Socket[Any], watch: LinkWatch, port: int, timeout: float, what: str
+    ) -> None:
+        """Until ``sock`` has a message; RobotUnreachable as soon as the link says why not."""
+        start = time.monotonic()
+        while not sock.poll(round(min(timeout, DIAGNOSE_AFTER_S) * 1000)):
+            waited = time.monotonic() - start
+            # (never for a poll without waiting, as teleop's loop does 20 times a second)
+            if timeout > 0 and (waited >= DIAGNOSE_AFTER_S or waited >= timeout):
+                why = watch.diagnose(final=waited >= timeout)
+                if why is not None:
+                    raise RobotUnreachable(f"{self.cfg.robot}:{port}: {why}")
+            if waited >= timeout:
+                raise RobotTimeout(
+                    f"no {what} from {self.cfg.robot}:{port} within {timeout:g} s "
+                    "(is robotd running, and is this station's key authorized?)"
+                )
+
     def send(self, op: str, **args: Any) -> int:
         req_id = next(self._ids)
-        self.sock.send(request(req_id, op, **args))
+        try:  # never block: a DEALER whose handshake was refused has no peer to queue for
+            self.sock.send(request(req_id, op, **args), flags=zmq.NOBLOCK)
+        except zmq.Again:
+            why = self.watch.diagnose(final=True) or "the request cannot be queued"
+            raise RobotUnreachable(f"{self.cfg.robot}:{self.cfg.control_port}: {why}") from None
         return req_id
 
     def recv(self, timeout_s: float | None = None) -> tuple[Reply, list[bytes]]:
         """The next reply (and any extra frames), whatever request it answers."""
         timeout = self.cfg.timeout_s if timeout_s is None else timeout_s
-        if not self.sock.poll(round(timeout * 1000)):
-            raise RobotTimeout(
-                f"no reply from {self.cfg.robot}:{self.cfg.control_port} within {timeout:g} s "
-                "(is robotd running, and is this station's key authorized?)"
-            )
+        self._wait(self.sock, self.watch, self.cfg.control_port, timeout, "reply")
         frames = self.sock.recv_multipart(copy=True)
-        return decode_reply(frames[0]), frames[1:]
+        try:
+            return decode_reply(frames[0]), frames[1:]
+        except ProtocolError as e:
+            raise RobotError(
+                ErrorCode.BAD_REPLY, f"{self.cfg.robot}:{self.cfg.control_port}: {e.message}"
+            ) from None
 
     def call(self, op: str, timeout_s: float | None = None, **args: Any) -> Any:
         req_id = self.send(op, **args)
@@ -126,15 +197,21 @@ class RobotClient:
 
     def telemetry(self, timeout_s: float = 2.0) -> Telemetry:
         if self._sub is None:
-            self._sub = self._socket(zmq.SUB, self.cfg.telemetry_port)
-            self._sub.setsockopt(zmq.SUBSCRIBE, TELEMETRY_TOPIC)
-            self._sub.setsockopt(zmq.RCVHWM, 4)
-        if not self._sub.poll(round(timeout_s * 1000)):
-            raise RobotTimeout(
-                f"no telemetry from {self.cfg.robot}:{self.cfg.telemetry_port} within "
-                f"{timeout_s:g} s (is robotd running, and is this station's key authorized?)"
+            self._sub = self._socket(
+                zmq.SUB,
+                self.cfg.telemetry_port,
+                {zmq.MAXMSGSIZE: MAX_TELEMETRY_BYTES, zmq.RCVHWM: 4},
             )
-        _topic, body = self._sub.recv_multipart()
+            self._sub.setsockopt(zmq.SUBSCRIBE, TELEMETRY_TOPIC)
+            self._sub_watch = LinkWatch(self._sub, self.cfg.robot, self.cfg.telemetry_port)
+        assert self._sub_watch is not None
+        self._wait(self._sub, self._sub_watch, self.cfg.telemetry_port, timeout_s, "telemetry")
+        frames = self._sub.recv_multipart()
         while self._sub.poll(0):  # only the newest matters
-            _topic, body = self._sub.recv_multipart()
-        return decode_telemetry(body)
+            frames = self._sub.recv_multipart()
+        try:
+            return decode_telemetry(frames[-1])
+        except ProtocolError as e:
+            raise RobotError(
+                ErrorCode.BAD_REPLY, f"{self.cfg.robot}:{self.cfg.telemetry_port}: {e.message}"
+            ) from None

@@ -10,15 +10,32 @@ from __future__ import annotations
 
 import asyncio
 import itertools
+import logging
 from collections.abc import Callable
 from typing import Any
 
 import zmq
 import zmq.asyncio
 
-from shared.protocol import TELEMETRY_TOPIC, Telemetry, decode_reply, decode_telemetry, request
-from station.client import RobotError, RobotTimeout, connect_socket, link_keys
+from shared.protocol import (
+    MAX_REPLY_BYTES,
+    TELEMETRY_TOPIC,
+    ProtocolError,
+    Telemetry,
+    decode_reply,
+    decode_telemetry,
+    request,
+)
+from station.client import (
+    MAX_TELEMETRY_BYTES,
+    RobotError,
+    RobotTimeout,
+    connect_socket,
+    link_keys,
+)
 from station.config import StationConfig
+
+log = logging.getLogger("station.console")
 
 #: Requests kept waiting for a reply at most (drives go at 20 Hz; ~50 s of a dead link).
 MAX_WAITING = 1000
@@ -31,12 +48,12 @@ class AsyncLink:
         keys = link_keys(cfg, insecure)
         self.ctx = zmq.asyncio.Context()
         self.sock = self.ctx.socket(zmq.DEALER)
-        self.sock.setsockopt(zmq.RCVHWM, 0)
-        connect_socket(self.sock, cfg, cfg.control_port, keys)
+        limits: dict[int, int] = {zmq.MAXMSGSIZE: MAX_REPLY_BYTES, zmq.RCVHWM: 0}
+        connect_socket(self.sock, cfg, cfg.control_port, keys, limits)
         self.sub = self.ctx.socket(zmq.SUB)
         self.sub.setsockopt(zmq.SUBSCRIBE, TELEMETRY_TOPIC)
-        self.sub.setsockopt(zmq.RCVHWM, 4)
-        connect_socket(self.sub, cfg, cfg.telemetry_port, keys)
+        limits = {zmq.MAXMSGSIZE: MAX_TELEMETRY_BYTES, zmq.RCVHWM: 4}
+        connect_socket(self.sub, cfg, cfg.telemetry_port, keys, limits)
         self._ids = itertools.count(1)
         self._waiting: dict[int, asyncio.Future[Any]] = {}
         self._tasks: list[asyncio.Task[None]] = []
@@ -60,7 +77,11 @@ class AsyncLink:
     async def _replies(self) -> None:
         while True:
             frames = await self.sock.recv_multipart()
-            reply = decode_reply(frames[0])
+            try:
+                reply = decode_reply(frames[0])
+            except ProtocolError as e:  # a hostile or broken reply: dropped, the link goes on
+                log.warning("robot: %s", e.message)
+                continue
             fut = self._waiting.pop(reply.id, None)
             if fut is None or fut.done():
                 continue  # answered after its caller gave up
@@ -72,8 +93,13 @@ class AsyncLink:
 
     async def _telemetry(self, on_telemetry: Callable[[Telemetry], None]) -> None:
         while True:
-            _topic, body = await self.sub.recv_multipart()
-            on_telemetry(decode_telemetry(body))
+            frames = await self.sub.recv_multipart()
+            try:
+                telemetry = decode_telemetry(frames[-1])
+            except ProtocolError as e:  # dropped, as a bad reply is
+                log.warning("robot: %s", e.message)
+                continue
+            on_telemetry(telemetry)
 
     def send(self, op: str, **args: Any) -> asyncio.Future[Any]:
         """Send now; the future gets the result (or RobotError). Nobody has to await it."""
