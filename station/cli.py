@@ -29,6 +29,12 @@ class _LazyConsole:
 console: Any = _LazyConsole()
 
 
+def rich_console() -> Any:
+    """The real Console, for rich objects that take one (``Live`` needs the real thing)."""
+    console.file  # noqa: B018 (any attribute of the stand-in puts the real one in its place)
+    return globals()["console"]
+
+
 def Console(**kw: Any) -> Any:
     from rich.console import Console as RichConsole
 
@@ -244,7 +250,7 @@ def cmd_status(args: argparse.Namespace) -> int:
         if not args.watch:
             console.print(telemetry_table(client.telemetry(timeout_s=client.cfg.timeout_s)))
             return 0
-        with Live(console=console, auto_refresh=False) as live:
+        with Live(console=rich_console(), auto_refresh=False) as live:
             lost = False
             while True:
                 try:  # the robot sends >= 5 Hz: a second without telemetry is a lost link
@@ -373,6 +379,9 @@ def cmd_pull(args: argparse.Namespace) -> int:
         else:  # ids, unique prefixes or labels, each then checked as the robot checks it
             from station.session_ids import resolve_all
 
+            for word in args.ids:  # a path in it is no id, prefix or label: refused unasked
+                if any(c in word for c in "/\\\0") or word in (".", ".."):
+                    validate_session_id(word)
             listed = client.call("session_list")
             ids = [validate_session_id(i) for i in resolve_all(listed, list(args.ids))]
         for line in refused:
@@ -457,7 +466,7 @@ def cmd_drive(args: argparse.Namespace) -> int:
                     segments,
                     speed_scale=scale,
                     record_label=args.record,
-                    console=console,
+                    console=rich_console(),
                 )
         from station.teleop import TeleopError, run_teleop
 
@@ -468,7 +477,7 @@ def cmd_drive(args: argparse.Namespace) -> int:
         with connect(args) as client:
             return run_teleop(
                 client,
-                console=console,
+                console=rich_console(),
                 speed_scale=scale,
                 first_hold_s=args.repeat_delay,
                 record_label=args.record,
@@ -696,16 +705,19 @@ def build_parser(only: str | None = None) -> argparse.ArgumentParser:
         ("pin", "fetch the robot's public key, show its fingerprint, pin it (as ssh does)"),
     ):
         k = ksub.add_parser(name, help=text)
-        k.add_argument(
-            "--config", type=Path, help="station config (default ~/.config/odomlab/station.toml)"
-        )
-        add_keys_dir(k)
+        if name == "pin":  # the one keys command that uses the network
+            add_link_args(k)
+            k.add_argument("host", nargs="?", metavar="HOST", help="the robot (default: --robot)")
+            k.add_argument("--yes", action="store_true", help="pin without asking")
+        else:  # the others only need to know where the keys are
+            k.add_argument(
+                "--config",
+                type=Path,
+                help="station config (default ~/.config/odomlab/station.toml)",
+            )
+            add_keys_dir(k)
         if name in ("init", "pin"):
             k.add_argument("--force", action="store_true", help="replace an existing key")
-        if name == "pin":  # the one keys command that uses the network
-            k.add_argument("host", nargs="?", metavar="HOST", help="the robot (default: --robot)")
-            k.add_argument("--key-port", type=int, help="robotd's key port (default 7713)")
-            k.add_argument("--yes", action="store_true", help="pin without asking")
     keys.set_defaults(func=cmd_keys)
 
     st = sub.add_parser("status", help="the robot's live telemetry")
@@ -722,7 +734,13 @@ def build_parser(only: str | None = None) -> argparse.ArgumentParser:
 
     es = sub.add_parser("estop", help="latch the robot's e-stop (kept across restarts), or release")
     add_link_args(es)
-    es.add_argument("action", nargs="?", choices=("latch", "release"), default="latch")
+    es.add_argument(
+        "action",
+        nargs="?",
+        choices=("latch", "release"),
+        default="latch",
+        help="latch (the default) or release the e-stop",
+    )
     es.set_defaults(func=cmd_estop)
 
     ses = sub.add_parser("session", help="start, stop, list and inspect sessions on the robot")
@@ -771,7 +789,9 @@ def build_parser(only: str | None = None) -> argparse.ArgumentParser:
     pl.set_defaults(func=cmd_pull)
 
     vf = sub.add_parser("verify", help="check pulled sessions against the robot's digest")
-    vf.add_argument("sessions", nargs="+", type=Path, metavar="SESSION_DIR")
+    vf.add_argument(
+        "sessions", nargs="+", type=Path, metavar="SESSION_DIR", help="pulled session folders"
+    )
     vf.set_defaults(func=cmd_verify)
 
     sv = sub.add_parser("survey", help="arena survey files")
