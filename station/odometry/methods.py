@@ -38,6 +38,9 @@ class Method(Generic[P]):
     description: str
     params: type[P]
     fn: Callable[[OdometryInput, P], Trajectory]
+    # methods with the same ``shares`` reuse one costly result (OdometryInput.derived), so
+    # station process runs them in one task; "": nothing shared, a task of its own
+    shares: str = ""
 
     def params_for(
         self, data: OdometryInput | None, overrides: dict[str, Any] | None = None, source: str = ""
@@ -108,6 +111,7 @@ METHODS: dict[str, Method[Any]] = {
             "the source's own odometry if any (a CARMEN log's ODOM), else constant velocity",
             IcpParams,
             icp,
+            shares="scan_matching",
         ),
         Method(
             "generalized",
@@ -115,6 +119,7 @@ METHODS: dict[str, Method[Any]] = {
             "bias-corrected gyro, integrated at the IMU rate; no encoders",
             GeneralizedParams,
             generalized,
+            shares="scan_matching",
         ),
     )
 }

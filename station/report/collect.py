@@ -1,23 +1,22 @@
-"""Run everything on the sessions and collect the numbers the report shows.
+"""What the report shows of a session, and its ground truth.
 
-For each session: the ground truth (the overhead camera; a session without
-frames falls back to the simulator's truth, and says so), every odometry
-method of the registry, the calibrated kinematics (fitted on a calibration
-session, never on the session it is applied to), learned models when given,
-and the evaluation of each against the ground truth (station.evaluation:
-evo's definitions). Odometry starts at the origin, so it is compared anchored
-at the ground truth's first pose (``origin``: the paper's mean position
-error, drift) and after the best rigid fit (``se2``: the ATE). A session with
-LiDAR scans also gets occupancy-grid maps from every pose source, scored
-against the ground truth's map (``station.report.maps``).
+(The runs are :mod:`station.report.tasks`, scheduled by
+:mod:`station.report.schedule`.) For each session: the ground truth (the
+overhead camera; a session without frames falls back to the simulator's truth,
+and says so), every odometry method of the registry, the calibrated kinematics
+(fitted on a calibration session, never on the session it is applied to),
+learned models when given, and the evaluation of each against the ground truth
+(station.evaluation: evo's definitions). Odometry starts at the origin, so it
+is compared anchored at the ground truth's first pose (``origin``: the paper's
+mean position error, drift) and after the best rigid fit (``se2``: the ATE). A
+session with LiDAR scans also gets occupancy-grid maps from every pose source,
+scored against the ground truth's map (``station.report.maps``).
 """
 
 from __future__ import annotations
 
 import dataclasses
 import math
-import warnings
-from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -25,18 +24,13 @@ from typing import Any
 import numpy as np
 
 from shared.session import SessionReader
-from shared.trajectory import Trajectory, write_tum
-from station.evaluation import Evaluation, EvaluationError, evaluate
+from shared.trajectory import Trajectory
+from station.evaluation import Evaluation, evaluate
 from station.groundtruth.command import load_intrinsics
 from station.groundtruth.pipeline import GroundTruth, Options, run_random_access
 from station.groundtruth.sources import SessionFrames
-from station.odometry import calibrated as calib
-from station.odometry.methods import METHODS
-from station.odometry.source import OdometryError, OdometryInput, load_session
-from station.odometry.tracks import OdometryWarning
-from station.report.maps import MapSection, session_maps
-
-Step = Callable[[str], None]
+from station.odometry.source import OdometryError
+from station.report.maps import MapSection
 
 
 @dataclass
@@ -64,9 +58,11 @@ class SessionResult:
     maps: MapSection | None = None  # None: no LiDAR scans (or none inside the trajectories)
 
 
-def ground_truth(
-    folder: Path, camera: Path | None
-) -> tuple[Trajectory, str, dict[str, Any], GroundTruth | None]:
+Truth = tuple[Trajectory, str, dict[str, Any], GroundTruth | None]  # see ground_truth
+
+
+def ground_truth(folder: Path, camera: Path | None) -> Truth:
+    """The trajectory, where it came from, its quality figures, the camera pipeline's result."""
     reader = SessionReader(folder)
     if reader.manifest.counts.frames > 0:
         src = SessionFrames(folder)
@@ -92,95 +88,14 @@ def ground_truth(
     return traj, "simulation truth (the session has no camera frames)", {}, None
 
 
-def _evaluate(gt: Trajectory, est: Trajectory) -> tuple[Evaluation, Evaluation]:
+def evaluate_both(gt: Trajectory, est: Trajectory) -> tuple[Evaluation, Evaluation]:
     return evaluate(gt, est, align="origin"), evaluate(gt, est, align="se2")
 
 
-def _params_dict(p: Any) -> dict[str, Any]:
+def params_dict(p: Any) -> dict[str, Any]:
     if dataclasses.is_dataclass(p) and not isinstance(p, type):
         return dataclasses.asdict(p)
     return {}
-
-
-def process_session(
-    folder: Path,
-    *,
-    camera: Path | None,
-    calibration: calib.Calibration | None,
-    models: list[Path],
-    out: Path,
-    step: Step,
-    methods: Sequence[str] | None = None,
-) -> SessionResult:
-    """Ground truth, then each of ``methods`` (default: every registered one) and model."""
-    step(f"{folder.name}: ground truth")
-    gt, gt_source, quality, gtr = ground_truth(folder, camera)
-    reader = SessionReader(folder)
-    res = SessionResult(
-        folder, reader.manifest.id, reader.manifest.label, gt, gt_source, quality, gtr
-    )
-    out.mkdir(parents=True, exist_ok=True)
-    write_tum(gt, out / "groundtruth.tum")
-    data: OdometryInput = load_session(folder)
-    for name in methods if methods is not None else list(METHODS):
-        method = METHODS[name]
-        step(f"{folder.name}: {name}")
-        try:
-            if name == "calibrated":
-                if calibration is None:
-                    res.skipped[name] = "no calibration session (give two or more sessions)"
-                    continue
-                params = calibration.params
-            else:
-                params = method.params_for(data)
-            with warnings.catch_warnings(record=True) as caught:
-                warnings.simplefilter("always", OdometryWarning)
-                traj = method.run(data, params)
-            for w in caught:
-                if issubclass(w.category, OdometryWarning):
-                    res.warnings.append(f"{name}: {w.message}")
-            o, s = _evaluate(gt, traj)
-        except (OdometryError, EvaluationError) as e:
-            res.skipped[name] = str(e)
-            continue
-        write_tum(traj, out / f"{name.replace('+', '_')}.tum")
-        res.methods.append(MethodResult(name, method.description, traj, o, s, _params_dict(params)))
-    for model in models:
-        step(f"{folder.name}: model {model.name}")
-        try:
-            from station.learned import load_model, predict_trajectory
-
-            m = load_model(model)
-            traj = predict_trajectory(m, folder)
-            o, s = _evaluate(gt, traj)
-        except ImportError as e:
-            res.skipped[model.name] = f"learned models need PyTorch ({e})"
-            continue
-        except (ValueError, EvaluationError) as e:
-            res.skipped[model.name] = str(e)
-            continue
-        name = f"learned: {model.stem}"
-        write_tum(traj, out / f"learned_{model.stem}.tum")
-        res.methods.append(MethodResult(name, f"network from {model}", traj, o, s, {}))
-    step(f"{folder.name}: maps")
-    res.maps = build_maps(res, data, out / "maps")
-    return res
-
-
-def build_maps(res: SessionResult, data: OdometryInput, out: Path) -> MapSection | None:
-    """The maps of every method's poses (anchored, as in the figures) and the reference's."""
-    if not data.scans:
-        return None
-    sources = [(r.name, r.origin.transform.apply(r.trajectory)) for r in res.methods]
-    return session_maps(data.scans, data.scan_t_ns, res.gt, res.gt_source, sources, out)
-
-
-def fit_calibration(folder: Path, camera: Path | None, step: Step) -> calib.Calibration:
-    step(f"{folder.name}: calibration of the kinematics")
-    gt, gt_source, _q, _g = ground_truth(folder, camera)
-    data = load_session(folder)
-    nominal = METHODS["calibrated"].params_for(data)
-    return calib.fit(data, gt, nominal, f"{folder} ({gt_source})")
 
 
 def summary_row(r: MethodResult) -> dict[str, Any]:

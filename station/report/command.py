@@ -11,8 +11,8 @@ from rich.console import Console
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 
 from station.odometry.methods import METHODS, get_method
-from station.report.collect import fit_calibration, process_session
 from station.report.html import write_report, write_results
+from station.report.schedule import Processing, default_workers, executor
 
 
 def add_parser(sub: Any) -> None:
@@ -38,6 +38,19 @@ def add_parser(sub: Any) -> None:
         default=[],
         help="a learned model from station train (repeatable)",
     )
+    p.add_argument(
+        "--workers",
+        type=int,
+        default=default_workers(),
+        metavar="N",
+        help="local worker processes (default: one per core; 1: all in this process)",
+    )
+    p.add_argument(
+        "--scheduler",
+        metavar="ADDRESS",
+        help="run the tasks on this Dask distributed scheduler (tcp://HOST:PORT) instead; "
+        "its workers need odomlab and the same paths to the sessions and -o",
+    )
     p.set_defaults(func=cmd_process)
 
 
@@ -51,37 +64,30 @@ def cmd_process(args: argparse.Namespace) -> int:
     if cal_session is None and len(sessions) > 1 and "calibrated" in methods:
         # the first of several is the calibration session (only when it is needed)
         cal_session, sessions = sessions[0], sessions[1:]
-    # per session: ground truth, each method and model, the maps
-    steps = (len(methods) + 2 + len(args.model)) * len(sessions) + (1 if cal_session else 0)
+    if args.workers < 1:
+        raise ValueError(f"--workers must be >= 1, got {args.workers}")
     out: Path = args.out
     out.mkdir(parents=True, exist_ok=True)
-    results = []
-    with Progress(
-        TextColumn("{task.description}"),
-        BarColumn(),
-        TextColumn("{task.completed}/{task.total}"),
-        TimeElapsedColumn(),
-        console=console,
-        transient=True,
-    ) as bar:
-        task = bar.add_task("processing", total=steps)
+    job = Processing(sessions, cal_session, args.camera, list(args.model), methods, out)
+    with (
+        Progress(
+            TextColumn("{task.description}"),
+            BarColumn(),
+            TextColumn("{task.completed}/{task.total}"),
+            TimeElapsedColumn(),
+            console=console,
+            transient=True,
+        ) as bar,
+        executor(args.workers, args.scheduler) as ex,
+    ):
+        rows = [(name, bar.add_task(name, total=n)) for name, n in job.rows()]
 
-        def step(what: str) -> None:
-            bar.update(task, advance=1, description=what)
+        def done(row: int, what: str) -> None:
+            name, task = rows[row]
+            bar.update(task, advance=1, description=f"{name}: {what}")
 
-        calibration = fit_calibration(cal_session, args.camera, step) if cal_session else None
-        for folder in sessions:
-            results.append(
-                process_session(
-                    folder,
-                    camera=args.camera,
-                    calibration=calibration,
-                    models=args.model,
-                    methods=methods,
-                    out=out / folder.name,
-                    step=step,
-                )
-            )
+        results = job.run(ex, done)
+    calibration = job.calibration
     notes = []
     if calibration is not None:
         b, a = calibration.before, calibration.after
