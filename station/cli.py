@@ -474,6 +474,10 @@ def build_parser() -> argparse.ArgumentParser:
 
     add_process(sub)
 
+    from station.dataset.command import add_parser as add_dataset
+
+    add_dataset(sub)
+
     pl = sub.add_parser("pull", help="download sessions from the robot (resumable, verified)")
     add_link_args(pl)
     pl.add_argument("ids", nargs="*", metavar="ID", help="session ids")

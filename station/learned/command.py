@@ -19,7 +19,11 @@ _DEFAULTS = {"epochs": 60, "batch_size": 1024, "lr": 3e-3, "seed": 0, "threads":
 
 def add_train_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument(
-        "sessions", nargs="+", type=Path, metavar="SESSION_DIR", help="training sessions"
+        "sessions",
+        nargs="+",
+        type=Path,
+        metavar="SESSION_DIR",
+        help="training sessions, or data sets from station dataset (their sessions)",
     )
     p.add_argument(
         "--sensors",
@@ -129,8 +133,16 @@ def run_train(args: argparse.Namespace) -> int:
         if not p.parent.is_dir():
             raise FileNotFoundError(f"{p.parent}: no such folder for the model file")
     t0 = time.perf_counter()
-    gts = resolve_gt(list(args.sessions), args.gt)
-    data = [load_session_data(s, g) for s, g in zip(args.sessions, gts, strict=True)]
+    from station.learned.parquet import ParquetRecords, is_dataset
+
+    sets = [s for s in args.sessions if is_dataset(s)]
+    folders = [s for s in args.sessions if not is_dataset(s)]
+    if sets and args.gt:
+        raise LearnedError(f"{sets[0]}: a data set carries its own ground truth: no --gt")
+    gts = resolve_gt(folders, args.gt) if folders else []
+    data = [load_session_data(s, g) for s, g in zip(folders, gts, strict=True)]
+    for d in sets:
+        data.extend(ParquetRecords(d).sessions)
     read_s = time.perf_counter() - t0
     records = sum(len(d) for d in data)
     print(f"read {len(data)} session(s), {records} records, in {read_s:.1f} s")
