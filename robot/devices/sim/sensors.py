@@ -21,6 +21,7 @@ from shared.records import ENCODER_CHANNELS
 from shared.survey import Arena
 
 GRAVITY = 9.80665
+FloatArray = npt.NDArray[np.float64]
 
 
 class _Cursor:
@@ -100,8 +101,10 @@ class SimImu:
         c = self._cfg
         rng = self._rng
         sq = math.sqrt(self._dt)
-        g_drift = np.cumsum(rng.normal(0.0, c.gyro_bias_walk * sq, (n, 3)), axis=0)
-        a_drift = np.cumsum(rng.normal(0.0, c.accel_bias_walk * sq, (n, 3)), axis=0)
+        # one draw for the four noises (normal(0, s) is s times the standard normal, in order)
+        z = rng.standard_normal((4, n, 3))
+        g_drift = np.cumsum(c.gyro_bias_walk * sq * z[0], axis=0)
+        a_drift = np.cumsum(c.accel_bias_walk * sq * z[1], axis=0)
         g_bias = self._gyro_bias + g_drift
         a_bias = self._accel_bias + a_drift
         if n:
@@ -113,8 +116,8 @@ class SimImu:
         true_a[:, 0] = rows[:, W.AX]
         true_a[:, 1] = rows[:, W.V] * rows[:, W.W]  # centripetal
         true_a[:, 2] = GRAVITY
-        gyro = true_g + g_bias + rng.normal(0.0, c.gyro_noise, (n, 3))
-        accel = true_a + a_bias + rng.normal(0.0, c.accel_noise, (n, 3))
+        gyro = true_g + g_bias + c.gyro_noise * z[2]
+        accel = true_a + a_bias + c.accel_noise * z[3]
         return ImuBatch(t_ns=t, gyro=gyro, accel=accel)
 
     def health(self) -> Health:
@@ -151,6 +154,7 @@ class SimLidar:
         self._angles = np.linspace(0.0, 2 * math.pi, cfg.beams, endpoint=False)
         # walls as segments (x0, y0, x1, y1): the arena's rectangle
         w, h = arena.width, arena.height
+        self._size = (w, h)
         self._walls = np.array([[0, 0, w, 0], [w, 0, w, h], [w, h, 0, h], [0, h, 0, 0]], float)
 
     def read(self) -> list[Scan]:
@@ -174,15 +178,11 @@ class SimLidar:
         ang = poses[:, 2] + self._angles
         dx, dy = np.cos(ang), np.sin(ang)
         ox, oy = poses[:, 0], poses[:, 1]
-        best = np.full(len(ang), np.inf)
-        for x0, y0, x1, y1 in self._walls:
-            ex, ey = x1 - x0, y1 - y0
-            den = dx * ey - dy * ex
-            with np.errstate(divide="ignore", invalid="ignore"):
-                s = ((x0 - ox) * ey - (y0 - oy) * ex) / den  # distance along the ray
-                u = ((x0 - ox) * dy - (y0 - oy) * dx) / den  # position along the wall
-            hit = (np.abs(den) > 1e-12) & (s > 0) & (u >= 0) & (u <= 1)
-            best = np.where(hit & (s < best), s, best)
+        w, h = self._size
+        if ox.min() > 0 and oy.min() > 0 and ox.max() < w and oy.max() < h:
+            best = self._inside(ox, oy, dx, dy)
+        else:
+            best = self._outside(ox, oy, dx, dy)
         ranges = best + self._rng.normal(0.0, c.range_noise, len(best))
         lost = (
             ~np.isfinite(best)
@@ -192,6 +192,28 @@ class SimLidar:
         )
         ranges[lost] = 0.0
         return ranges
+
+    def _inside(self, ox: FloatArray, oy: FloatArray, dx: FloatArray, dy: FloatArray) -> FloatArray:
+        """Ray lengths to the walls from inside the rectangle: the nearer of its x and y walls."""
+        w, h = self._size
+        with np.errstate(divide="ignore", invalid="ignore"):
+            tx = np.where(dx > 1e-12, (w - ox) / dx, np.where(dx < -1e-12, -ox / dx, np.inf))
+            ty = np.where(dy > 1e-12, (h - oy) / dy, np.where(dy < -1e-12, -oy / dy, np.inf))
+        return np.minimum(tx, ty)
+
+    def _outside(
+        self, ox: FloatArray, oy: FloatArray, dx: FloatArray, dy: FloatArray
+    ) -> FloatArray:
+        """Ray lengths from anywhere: every ray against every wall segment (rows: walls)."""
+        x0, y0, x1, y1 = (self._walls[:, i : i + 1] for i in range(4))
+        ex, ey = x1 - x0, y1 - y0
+        den = dx * ey - dy * ex
+        with np.errstate(divide="ignore", invalid="ignore"):
+            s = ((x0 - ox) * ey - (y0 - oy) * ex) / den  # distance along the ray
+            u = ((x0 - ox) * dy - (y0 - oy) * dx) / den  # position along the wall
+        hit = (np.abs(den) > 1e-12) & (s > 0) & (u >= 0) & (u <= 1)
+        best: FloatArray = np.where(hit, s, np.inf).min(axis=0)
+        return best
 
     def health(self) -> Health:
         return Health()

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import math
 import threading
+from collections import deque
 from dataclasses import dataclass
 
 import numpy as np
@@ -27,6 +28,8 @@ from robot.config import SimConfig
 T, X, Y, TH, V, W, VL, VR, AX, DL, DR, AL, AR = range(13)
 COLUMNS = 13
 HISTORY_S = 5.0
+#: physics steps computed as one block, written to the history in one copy
+BLOCK_STEPS = 200
 
 
 @dataclass(frozen=True)
@@ -50,6 +53,7 @@ class World:
         self._rng = np.random.default_rng(cfg.seed)
         self._lock = threading.RLock()
         self._setpoint = (0.0, 0.0)
+        self._pending: deque[tuple[int, float, float]] = deque()  # (first step, left, right)
         x, y, th = r.start_pose
         # state: x, y, theta, v, w, vl, vr, dist_l, dist_r, absdist_l, absdist_r, slip
         self._state = [x, y, th, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, r.longitudinal_slip]
@@ -68,10 +72,14 @@ class World:
     # -- inputs ---------------------------------------------------------------
 
     def set_tracks(self, t_ns: int, left: float, right: float) -> None:
-        """New track speed set-points (m/s), effective from the first step after t_ns."""
+        """New track speed set-points (m/s), effective from the first step after t_ns.
+
+        Kept until the world is next advanced (nobody reads it in between): the
+        steps are then computed in blocks, not one call each.
+        """
         with self._lock:
-            self.advance_to(t_ns)
-            self._setpoint = (left, right)
+            first = max((t_ns - self.start_ns) // self.dt_ns, self._step) + 1
+            self._pending.append((first, left, right))
 
     def reset_pose(self, x: float, y: float, theta: float) -> None:
         with self._lock:
@@ -92,58 +100,94 @@ class World:
         with self._lock:
             target = (t_ns - self.start_ns) // self.dt_ns
             while self._step < target:
-                self._physics_step()
-                self._step += 1
-                self._record_row()
+                self._physics_steps(min(target - self._step, BLOCK_STEPS))
 
-    def _next_noise(self) -> float:
-        i = self._noise_i
-        if i >= len(self._noise):
-            self._noise = self._rng.standard_normal(4096)
-            i = 0
-        self._noise_i = i + 1
-        return float(self._noise[i])
+    def _take_noise(self, k: int) -> npt.NDArray[np.float64]:
+        """The next ``k`` values of the noise stream (the same stream, however it is cut)."""
+        parts = []
+        while k > 0:
+            if self._noise_i >= len(self._noise):
+                self._noise = self._rng.standard_normal(4096)
+                self._noise_i = 0
+            take = min(k, len(self._noise) - self._noise_i)
+            parts.append(self._noise[self._noise_i : self._noise_i + take])
+            self._noise_i += take
+            k -= take
+        return np.concatenate(parts) if len(parts) != 1 else parts[0]
 
-    def _physics_step(self) -> None:
+    def _physics_steps(self, k: int) -> None:
+        """``k`` steps of the motor lag, the slip model and the pose.
+
+        A plain loop on local floats: the blocks are short (the operator and the
+        sensors ask for the pose every few steps), where numpy's per-call cost
+        would exceed the arithmetic. The rows go into the history in one copy.
+        """
         r = self.cfg.robot
-        dt = self.dt
-        s = self._state
-        x, y, th, v_prev, _w, vl, vr, dl, dr, al, ar, slip = s
+        dt, dt_ns, alpha = self.dt, self.dt_ns, self._alpha
+        track, icr_base, icr_per = r.track_width, r.icr_base, r.icr_per_rad_s
+        q = r.slip_noise * math.sqrt(dt)
+        mean_slip, pull = r.longitudinal_slip, min(1.0, dt / 2.0)
+        cos, sin = math.cos, math.sin
+        x, y, th, v, w, vl, vr, dl, dr, al, ar, slip = self._state
         sl, sr = self._setpoint
-        vl += (sl - vl) * self._alpha
-        vr += (sr - vr) * self._alpha
-        w_track = (vr - vl) / r.track_width
-        chi = r.icr_base + r.icr_per_rad_s * abs(w_track)
-        # the slip share wanders (a bounded random walk around its mean)
-        slip += r.slip_noise * math.sqrt(dt) * self._next_noise()
-        slip += (r.longitudinal_slip - slip) * min(1.0, dt / 2.0)
-        slip = min(max(slip, 0.0), 0.5)
-        v = 0.5 * (vl + vr) * (1.0 - slip)
-        w = w_track / chi
-        th_mid = th + 0.5 * w * dt
-        x += v * math.cos(th_mid) * dt
-        y += v * math.sin(th_mid) * dt
-        th += w * dt
-        s[:] = [x, y, th, v, w, vl, vr, dl + vl * dt, dr + vr * dt]
-        s += [al + abs(vl) * dt, ar + abs(vr) * dt, slip]
-        self._ax = (v - v_prev) / dt
+        pending = self._pending
+        first = self._step + 1
+        t0 = self.step_time(first)
+        rows = []
+        for j, n in enumerate(self._take_noise(k).tolist()):
+            while pending and pending[0][0] <= first + j:
+                _, sl, sr = pending.popleft()
+            vl += (sl - vl) * alpha
+            vr += (sr - vr) * alpha
+            w_track = (vr - vl) / track
+            chi = icr_base + icr_per * abs(w_track)
+            # the slip share wanders (a bounded random walk around its mean)
+            slip += q * n
+            slip += (mean_slip - slip) * pull
+            if slip < 0.0:  # (if, not min/max: two calls a step add up)
+                slip = 0.0
+            elif slip > 0.5:
+                slip = 0.5
+            v_prev = v
+            v = 0.5 * (vl + vr) * (1.0 - slip)
+            w = w_track / chi
+            th_mid = th + 0.5 * w * dt
+            x += v * cos(th_mid) * dt
+            y += v * sin(th_mid) * dt
+            th += w * dt
+            dl += vl * dt
+            dr += vr * dt
+            al += abs(vl) * dt
+            ar += abs(vr) * dt
+            ax = (v - v_prev) / dt
+            rows.append((t0 + j * dt_ns, x, y, th, v, w, vl, vr, ax, dl, dr, al, ar))
+        self._setpoint = (sl, sr)
+        self._state = [x, y, th, v, w, vl, vr, dl, dr, al, ar, slip]
+        self._ax = ax
+        self._append_rows(np.array(rows), t0 + dt_ns * np.arange(k, dtype=np.int64))
+        self._step += k
 
-    def _record_row(self) -> None:
-        if self._rows == len(self._hist):
-            keep = len(self._hist) // 2
-            self._hist[:keep] = self._hist[-keep:]
-            self._hist_t[:keep] = self._hist_t[-keep:]
+    def _append_rows(self, rows: npt.NDArray[np.float64], t: npt.NDArray[np.int64]) -> None:
+        k = len(rows)
+        if self._rows + k > len(self._hist):
+            keep = min(self._rows, len(self._hist) // 2)
+            self._hist[:keep] = self._hist[self._rows - keep : self._rows]
+            self._hist_t[:keep] = self._hist_t[self._rows - keep : self._rows]
             self._base += self._rows - keep
             self._rows = keep
+        self._hist[self._rows : self._rows + k] = rows
+        self._hist_t[self._rows : self._rows + k] = t
+        self._rows += k
+
+    def _record_row(self) -> None:
         s = self._state
-        row = self._hist[self._rows]
-        row[X], row[Y], row[TH], row[V], row[W] = s[0], s[1], s[2], s[3], s[4]
-        row[VL], row[VR], row[DL], row[DR], row[AL], row[AR] = s[5], s[6], s[7], s[8], s[9], s[10]
-        row[AX] = self._ax
+        row = np.empty((1, COLUMNS))
+        row[0, X : W + 1] = s[0:5]
+        row[0, VL], row[0, VR], row[0, DL], row[0, DR] = s[5], s[6], s[7], s[8]
+        row[0, AL], row[0, AR], row[0, AX] = s[9], s[10], self._ax
         t = self.step_time(self._step)
-        row[T] = t
-        self._hist_t[self._rows] = t
-        self._rows += 1
+        row[0, T] = t
+        self._append_rows(row, np.array([t], dtype=np.int64))
 
     # -- queries ----------------------------------------------------------------
 
@@ -164,14 +208,15 @@ class World:
         """The true pose at t_ns, interpolated between physics steps (advances if needed)."""
         with self._lock:
             self.advance_to(t_ns)
-            ts = self._hist_t[: self._rows]
-            i = int(np.searchsorted(ts, t_ns, side="right")) - 1
+            # rows are consecutive steps on the fixed grid: the index is arithmetic
+            i = (t_ns - self.start_ns) // self.dt_ns - self._base
             i = min(max(i, 0), self._rows - 1)
-            a = self._hist[i]
-            if i + 1 >= self._rows or t_ns <= ts[i]:
+            a = self._hist[i].tolist()
+            ta = self.step_time(self._base + i)
+            if i + 1 >= self._rows or t_ns <= ta:
                 return Pose(a[X], a[Y], a[TH], a[V], a[W])
-            b = self._hist[i + 1]
-            f = (t_ns - ts[i]) / (ts[i + 1] - ts[i])
+            b = self._hist[i + 1].tolist()
+            f = (t_ns - ta) / self.dt_ns
             dth = math.remainder(b[TH] - a[TH], math.tau)
             return Pose(
                 a[X] + f * (b[X] - a[X]),
@@ -185,10 +230,15 @@ class World:
         """Vectorised true (x, y, theta) at many times within the kept history."""
         with self._lock:
             self.advance_to(int(t_ns.max()))
-            ts = self._hist_t[: self._rows].astype(np.float64)
-            h = self._hist[: self._rows]
+            # only the rows around the queried times (one revolution, not the whole history)
+            lo = max(int(np.searchsorted(self._hist_t[: self._rows], t_ns.min(), "right")) - 1, 0)
+            hi = min(int(np.searchsorted(self._hist_t[: self._rows], t_ns.max())) + 1, self._rows)
+            ts = self._hist_t[lo:hi].astype(np.float64)
+            h = self._hist[lo:hi]
             tq = t_ns.astype(np.float64)
-            th = np.unwrap(h[:, TH])
+            th = h[:, TH]
+            if len(th) > 1 and np.abs(np.diff(th)).max() > math.pi:
+                th = np.unwrap(th)  # a jump (reset_pose); steps alone never turn that far
             return np.stack(
                 [np.interp(tq, ts, h[:, X]), np.interp(tq, ts, h[:, Y]), np.interp(tq, ts, th)],
                 axis=1,
