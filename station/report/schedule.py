@@ -189,8 +189,10 @@ class Processing:
                 self._labels, out,
             )  # fmt: skip
 
-        def method_tasks(i: int, calibrated: bool) -> None:
+        def method_tasks(i: int, calibrated: bool, shared: bool | None = None) -> None:
             for names in self._groups:
+                if shared is not None and bool(METHODS[names[0]].shares) != shared:
+                    continue
                 if ("calibrated" in names) == calibrated:
                     what = ", ".join(names)
                     submit(
@@ -215,9 +217,16 @@ class Processing:
             submit(cal_row, "ground truth", cal_truth, ground_truth, self.cal_session, self.camera)
         for i, folder in enumerate(self.sessions):
             submit(i, "ground truth", got_truth(i), ground_truth, folder, self.camera)
-            method_tasks(i, calibrated=False)
-            if self.cal_session is None:  # the calibrated method (if asked) says it has none
-                method_tasks(i, calibrated=True)
+        # with workers, every session's costly tasks (a shared result) before the quick ones,
+        # so no worker is left with a long one at the end; in this process, session by
+        # session, which decodes each log once (tasks.session_input keeps the last ones)
+        inline = isinstance(ex, InlineExecutor)
+        for shared in (None,) if inline else (True, False):
+            for i in range(len(self.sessions)):
+                method_tasks(i, calibrated=False, shared=shared)
+                if self.cal_session is None:  # the calibrated method (if asked) says it has none
+                    method_tasks(i, calibrated=True, shared=shared)
+        for i, folder in enumerate(self.sessions):
             for m in self.models:
                 submit(i, f"model {m.name}", outcomes(i), tasks.run_model, folder, m)
         while pending:
