@@ -47,11 +47,16 @@ def simulate(out: Path, seconds: float, seed: int) -> None:
 
 
 class PeakMemory:
-    """Polls the resident memory of a process tree; the peak per process (MB)."""
+    """Polls a process tree: the peak resident memory (MB) and the CPU time (s) per process.
+
+    (Polled every 0.2 s, so a process's last fifth of a second of CPU may be missed.)
+    """
 
     def __init__(self, root: int, also: list[int] | None = None) -> None:
         self.roots = [root, *(also or [])]
         self.peak: dict[int, tuple[str, float]] = {}
+        self.cpu: dict[int, float] = {}
+        self.cpu_before: dict[int, float] = {}
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, daemon=True)
         self._thread.start()
@@ -67,15 +72,20 @@ class PeakMemory:
                     try:
                         mb = p.memory_info().rss / 2**20
                         name = " ".join(p.cmdline()[1:4])[:48]
+                        t = p.cpu_times()
                     except psutil.Error:
                         continue
+                    self.cpu_before.setdefault(
+                        p.pid, t.user + t.system if p.pid in self.roots[1:] else 0.0
+                    )
+                    self.cpu[p.pid] = t.user + t.system - self.cpu_before[p.pid]
                     old = self.peak.get(p.pid, (name, 0.0))
                     self.peak[p.pid] = (old[0], max(old[1], mb))
 
-    def stop(self) -> dict[int, tuple[str, float]]:
+    def stop(self) -> tuple[dict[int, tuple[str, float]], float]:
         self._stop.set()
         self._thread.join()
-        return self.peak
+        return self.peak, sum(self.cpu.values())
 
 
 def process(sessions: list[Path], out: Path, extra: list[str], watch: list[int]) -> tuple:
@@ -88,10 +98,10 @@ def process(sessions: list[Path], out: Path, extra: list[str], watch: list[int])
     mem = PeakMemory(proc.pid, watch)
     _out, err = proc.communicate()
     wall = time.perf_counter() - t0
-    peaks = mem.stop()
+    peaks, cpu = mem.stop()
     if proc.returncode != 0:
         raise SystemExit(f"station process {' '.join(extra)} failed:\n{err}")
-    return wall, peaks
+    return wall, peaks, cpu
 
 
 def outputs(out: Path) -> dict[str, bytes]:
@@ -146,11 +156,13 @@ def main() -> None:
     table = Table(
         title=f"station process, every method, {args.minutes:.0f} min in {args.sessions} sessions"
     )
-    for col in ("run", "wall (s)", "speed-up", "peak memory per process (MB)", "= serial"):
+    cols = ("run", "wall (s)", "speed-up", "CPU, all processes (s)", "peak memory per process (MB)")
+    for col in (*cols, "= serial"):
         table.add_column(col)
-    for name, (wall, peaks) in runs.items():
+    for name, (wall, peaks, cpu) in runs.items():
         mem = ", ".join(f"{mb:.0f}" for _n, mb in sorted(peaks.values(), key=lambda v: -v[1]))
-        table.add_row(name, f"{wall:.1f}", f"{serial / wall:.2f}x", mem, str(same[name]))
+        row = (name, f"{wall:.1f}", f"{serial / wall:.2f}x", f"{cpu:.1f}", mem, str(same[name]))
+        table.add_row(*row)
     console.print(table)
     console.print(
         f"goal: under 60 s for an hour with every method on this machine "
