@@ -671,6 +671,7 @@ class _Subcommands:
 _LAZY_HELP = {
     "groundtruth": "ground truth from the overhead camera",
     "process": "ground truth, every odometry method, evaluation, report",
+    "dataset": "sessions as a Parquet data set (records, raw streams, scans, every method's poses)",
     "evaluate": "compare an odometry estimate with the ground truth (TUM files): ATE, RPE, drift",
     "train": "train the paper's odometry networks (PyTorch) on sessions with ground truth",
     "import": "read external data sets (CARMEN LiDAR logs, ROS bags)",
@@ -767,6 +768,8 @@ def build_parser(only: str | None = None) -> argparse.ArgumentParser:
 
     sub.lazy("groundtruth", "station.groundtruth.command", "add_parser")
     sub.lazy("process", "station.report.command", "add_parser")
+
+    sub.lazy("dataset", "station.dataset.command", "add_parser")
 
     pl = sub.add_parser("pull", help="download sessions from the robot (resumable, verified)")
     add_link_args(pl)
