@@ -57,6 +57,7 @@ class CarmenLog:
             "params": len(self.params),
             "skipped": dict(self.skipped),
             "duration_s": (t[-1] - t[0]) / 1e9 if len(t) > 1 else 0.0,
+            "stamps_changed": monotonic_times(np.array(t, dtype=np.int64))[1],
             "path_length_m": length,
             "valid_beam_share": float(np.mean(np.concatenate([s.valid for s in self.scans])))
             if self.scans
@@ -180,15 +181,36 @@ def read_carmen(path: Path | str, max_range: float = DEFAULT_MAX_RANGE) -> Carme
 
 
 def scan_times_ns(scans: list[Scan2D]) -> np.ndarray:
-    """Strictly increasing scan times for a trajectory.
+    """Strictly increasing scan times for a trajectory (see :func:`monotonic_times`)."""
+    return monotonic_times(np.array([s.t_ns for s in scans], dtype=np.int64))[0]
 
-    Some logs (CSAIL) print their stamps as ``1.13486e+09``: 10 s resolution,
-    many scans share one stamp. Then the scans are spaced evenly over the
-    log's span (1 s apart when even that is zero): only the order is real.
+
+def monotonic_times(t: np.ndarray) -> tuple[np.ndarray, int]:
+    """The stamps made strictly increasing, and how many were changed.
+
+    A stamp at or before an earlier one (a clock stepped back) is replaced by
+    an even spacing between the good stamps around it; every other stamp is
+    the log's own. Some logs (CSAIL) print their stamps as ``1.13486e+09``:
+    10 s resolution, most scans share one stamp; when over half of the steps
+    fail, the scans are spaced evenly over the log's span instead (1 s apart
+    when even that is zero): only the order is real.
     """
-    t = np.array([s.t_ns for s in scans], dtype=np.int64)
+    t = np.asarray(t, dtype=np.int64)
     if len(t) < 2 or np.all(np.diff(t) > 0):
-        return t
-    span = int(t.max() - t.min())
-    step = max(span // (len(t) - 1), 1) if span > 0 else 1_000_000_000
-    return np.asarray(t[0] + step * np.arange(len(t), dtype=np.int64), dtype=np.int64)
+        return t, 0
+    bad = np.zeros(len(t), dtype=bool)
+    bad[1:] = t[1:] <= np.maximum.accumulate(t)[:-1]
+    if bad.sum() > (len(t) - 1) / 2:
+        span = int(t.max() - t.min())
+        step = max(span // (len(t) - 1), 1) if span > 0 else 1_000_000_000
+        return np.asarray(t[0] + step * np.arange(len(t), dtype=np.int64), dtype=np.int64), len(t)
+    good = np.flatnonzero(~bad)
+    out = t.copy()
+    idx = np.flatnonzero(bad)
+    # past the last good stamp: on at the log's median step
+    pace = float(np.median(np.diff(t[good]))) if len(good) > 1 else 1e9
+    fill = np.interp(idx, good, t[good].astype(np.float64))
+    tail = idx > good[-1]
+    fill[tail] = t[good[-1]] + pace * (idx[tail] - good[-1])
+    out[idx] = np.round(fill).astype(np.int64)
+    return out, len(idx)

@@ -37,13 +37,14 @@ from __future__ import annotations
 import math
 from collections import deque
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
 from shared.trajectory import Trajectory
 from station.lidar.deskew import GyroHeading, advance, twist
 from station.lidar.deskew import deskew as deskew_scan
+from station.lidar.frontend import Reference, robust_match
 from station.lidar.icp import IcpResult, Target, icp, se2_matrix, se2_params, transform
 from station.lidar.scans import FloatArray, Scan2D
 
@@ -55,6 +56,9 @@ MODES = ("scan_to_scan", "scan_to_map")
 class LidarOdometry:
     trajectory: Trajectory  # one pose per scan, the first at the origin (or at ``start``)
     results: list[IcpResult]  # one per scan after the first
+    #: per matched scan: whether the fit check failed even after the search (robust only)
+    flagged: list[bool] = field(default_factory=list)
+    searched: int = 0  # matches that needed more than the cheap starts
 
     @property
     def degenerate_share(self) -> float:
@@ -149,6 +153,7 @@ def icp_odometry(
     gyro: tuple[np.ndarray, np.ndarray] | None = None,
     deskew_passes: int = 2,
     map_voxel: float = 0.03,
+    robust: bool = True,
 ) -> LidarOdometry:
     """Chain ICP matches over ``scans``; ``times_ns`` overrides the scans' stamps.
 
@@ -182,6 +187,8 @@ def icp_odometry(
 
     poses: list[Pose] = [(0.0, 0.0, 0.0)]
     results: list[IcpResult] = []
+    flagged: list[bool] = []
+    searched = 0
     velocity: Pose = (0.0, 0.0, 0.0)  # body frame, m/s and rad/s: the last increment's
     prev_pts = points(scans[0], velocity)
     window: deque[FloatArray] = deque([prev_pts], maxlen=map_scans)
@@ -205,7 +212,13 @@ def icp_odometry(
                 inv = np.asarray(np.linalg.inv(se2_matrix(*poses[-1])), dtype=np.float64)
                 local = transform(np.vstack(window), *se2_params(inv))
                 target = Target(voxel_means(local, map_voxel) if map_voxel > 0 else local)
-            r = match(pts, target, step)
+            if robust:
+                rm = robust_match(pts, Reference(target, prev_pts), step, match)
+                r = rm.result
+                flagged.append(not rm.ok)
+                searched += rm.start not in ("guess", "zero")
+            else:
+                r = match(pts, target, step)
             if deskew and deskew_passes == 2 and b.timed and r.inlier_share >= min_inliers:
                 found = twist((r.x, r.y, r.theta), dt)
                 if _skew_change(b, pts, used, found, heading) > RESKEW_M:
@@ -223,7 +236,7 @@ def icp_odometry(
 
     p = np.array(poses)
     traj = Trajectory(t, p[:, 0], p[:, 1], np.unwrap(p[:, 2]))
-    return LidarOdometry(traj, results)
+    return LidarOdometry(traj, results, flagged, searched)
 
 
 def interpolate(traj: Trajectory, t_ns: np.ndarray) -> Trajectory:

@@ -29,6 +29,7 @@ from station.odometry.imu import ImuParams, imu_only
 from station.odometry.kinematics import OpticalParams, RotaryParams, optical, rotary
 from station.odometry.lidar_methods import GeneralizedParams, IcpParams, generalized, icp
 from station.odometry.params import P, make_params
+from station.odometry.slam_methods import SlamParams, slam_graph, slam_rbpf
 from station.odometry.source import OdometryError, OdometryInput
 
 
@@ -115,6 +116,20 @@ METHODS: dict[str, Method[Any]] = {
             "bias-corrected gyro, integrated at the IMU rate; no encoders",
             GeneralizedParams,
             generalized,
+        ),
+        Method(
+            "slam-graph",
+            "pose-graph SLAM: robust ICP front end (guesses from the odometry parameter), "
+            "loop closures verified by their fit, optimised with GTSAM",
+            SlamParams,
+            slam_graph,
+        ),
+        Method(
+            "slam-rbpf",
+            "Rao-Blackwellized particle filter SLAM as GMapping (seed 002): scan-matched "
+            "proposal, likelihood weights, adaptive resampling",
+            SlamParams,
+            slam_rbpf,
         ),
     )
 }

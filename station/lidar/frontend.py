@@ -1,0 +1,215 @@
+"""A scan matcher that knows when a match is wrong: fit check, several starts, a search.
+
+ICP converges to the nearest minimum, and on logs with large motion between
+scans and no odometry guess (the keyframed public logs: 0.5-1 m and 20-30
+degrees between scans) that is often a wrong one, with a good-looking inlier
+share: the wide gate pairs almost every point with *something*. What a wrong
+minimum cannot fake is the share of points lying on the reference's walls
+(within ``FIT_DIST``), compared with the share the reference could have seen
+at all (its overlap: a point inside the reference scan's field of view and
+not behind its walls). At the right pose indoors that ratio is 0.6-1; at a
+wrong minimum 0.1-0.3.
+
+:func:`robust_match` tries the cheap start first (the caller's guess:
+constant velocity or odometry) and stops when its fit passes, so dense logs
+keep their speed. Otherwise it tries zero motion, then ICP from several
+headings around both (``icp_search``), then a correlative search on a coarse
+grid (every heading in 4-degree steps, translations within ``SEARCH_M``,
+scored by the points landing on the reference's blurred walls, as in
+real-time correlative scan matching) whose best few poses are refined by
+ICP. The best fit wins; a match whose best fit still fails is flagged
+(``ok`` is False), not trusted.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+
+from station.lidar.icp import IcpResult, Target, transform
+from station.lidar.scans import FloatArray
+
+Pose = tuple[float, float, float]
+
+FIT_DIST = 0.05  # m: a point "on the reference" lies this close to a wall line of it
+NEAR_DIST = 0.3  # m: ... and this close to one of its points
+ACCEPT_RATIO = 0.8  # fit share / overlap share at or above this passes
+MIN_OVERLAP = 0.15  # below this the reference saw too little of the scan to judge
+PASS_OVERLAP = 0.5  # a pass needs this overlap: consecutive scans see mostly the same walls
+SEARCH_M = 3.0  # correlative search: translations within this of the start (m)
+SEARCH_CELL = 0.15  # its grid (m) and rotation step (deg)
+SEARCH_STEP_DEG = 4.0
+SHARE_TIE = 0.05  # fits this close are a tie: the earlier start wins
+SEARCH_HEADINGS_DEG = (-60.0, -40.0, -20.0, 20.0, 40.0, 60.0)  # ICP starts around a start
+
+
+@dataclass(frozen=True)
+class Fit:
+    share: float  # points within FIT_DIST of the target
+    overlap: float  # points the reference scan could have seen
+    ratio: float  # share / overlap (0 when the overlap is too small to judge)
+
+    @property
+    def ok(self) -> bool:
+        return self.overlap >= PASS_OVERLAP and self.ratio >= ACCEPT_RATIO
+
+
+@dataclass(frozen=True)
+class RobustMatch:
+    result: IcpResult
+    fit: Fit
+    start: str  # which start won: guess, zero, search, correlative
+    tries: int  # ICP runs spent
+
+    @property
+    def ok(self) -> bool:
+        return self.fit.ok
+
+    @property
+    def pose(self) -> Pose:
+        return (self.result.x, self.result.y, self.result.theta)
+
+
+class Reference:
+    """The reference of a match: its ICP target and the view of the scan it came from.
+
+    ``view`` is the reference scan's points in the target frame, seen from
+    ``origin`` (the reference sensor's position there): its range per
+    one-degree bearing bin bounds what the reference could have seen.
+    """
+
+    BINS = 360
+
+    def __init__(self, target: Target, view: FloatArray, origin: Pose = (0.0, 0.0, 0.0)) -> None:
+        self.target = target
+        self.origin = origin
+        local = transform(view - origin[:2], 0.0, 0.0, -origin[2]) if any(origin) else view
+        b = self._bins(local)
+        reach = np.zeros(self.BINS)
+        np.maximum.at(reach, b, np.hypot(local[:, 0], local[:, 1]))
+        self.reach = reach
+        self._grid: _Blurred | None = None
+
+    def _bins(self, p: FloatArray) -> np.ndarray:
+        a = np.arctan2(p[:, 1], p[:, 0])
+        return np.asarray(((a + math.pi) / (2 * math.pi) * self.BINS).astype(np.intp) % self.BINS)
+
+    def fit(self, moved: FloatArray) -> Fit:
+        """The fit of source points already moved into the target frame."""
+        # on a wall: within FIT_DIST of its line, and near one of its points (sparse
+        # beams far away sample a wall 10 cm apart, so a point-to-point gate would
+        # fail right poses)
+        d, i = self.target.tree.query(moved, distance_upper_bound=NEAR_DIST)
+        on = np.isfinite(d)
+        j = i[on]
+        off = np.einsum("ij,ij->i", self.target.normals[j], moved[on] - self.target.points[j])
+        on[np.flatnonzero(on)[np.abs(off) > FIT_DIST]] = False
+        o = self.origin
+        local = transform(moved - o[:2], 0.0, 0.0, -o[2]) if any(o) else moved
+        r = np.hypot(local[:, 0], local[:, 1])
+        seen = (r <= self.reach[self._bins(local)] + 0.2) | on
+        share, overlap = float(on.mean()), float(seen.mean())
+        ratio = share / overlap if overlap >= MIN_OVERLAP else 0.0
+        return Fit(share, overlap, ratio)
+
+    @property
+    def grid(self) -> _Blurred:
+        if self._grid is None:
+            self._grid = _Blurred(self.target.points, SEARCH_CELL)
+        return self._grid
+
+
+class _Blurred:
+    """The target's points on a coarse grid, blurred: a lookup table of "near a wall"."""
+
+    def __init__(self, points: FloatArray, cell: float) -> None:
+        from scipy.ndimage import maximum_filter
+
+        self.cell = cell
+        lo = points.min(axis=0) - SEARCH_M - 1.0
+        self.lo = lo
+        idx = np.floor((points - lo) / cell).astype(np.intp)
+        shape = idx.max(axis=0) + int(SEARCH_M / cell) + 3
+        g = np.zeros((int(shape[0]), int(shape[1])), dtype=np.float32)
+        g[idx[:, 0], idx[:, 1]] = 1.0
+        # a point one cell from a wall counts half: the grid's own quantisation
+        self.score = np.maximum(g, 0.5 * maximum_filter(g, size=3)).astype(np.float32)
+
+    def best(self, src: FloatArray, start: Pose, keep: int) -> list[Pose]:
+        """The ``keep`` best poses of an exhaustive search around ``start``."""
+        n = int(SEARCH_M / self.cell)
+        off = np.arange(-n, n + 1)
+        h, w = self.score.shape
+        found: list[tuple[float, Pose]] = []
+        for dth in np.arange(-180.0, 180.0, SEARCH_STEP_DEG):
+            th = start[2] + math.radians(dth)
+            p = transform(src, start[0], start[1], th)
+            c = np.floor((p - self.lo) / self.cell).astype(np.intp)
+            ix = c[:, 0][:, None] + off[None, :]  # points x offsets
+            iy = c[:, 1][:, None] + off[None, :]
+            okx = (ix >= 0) & (ix < h)
+            oky = (iy >= 0) & (iy < w)
+            # score[ix, iy] for every (dx, dy) pair: points x nx x ny
+            sx = np.clip(ix, 0, h - 1)
+            sy = np.clip(iy, 0, w - 1)
+            vals = self.score[sx[:, :, None], sy[:, None, :]]
+            vals *= (okx[:, :, None] & oky[:, None, :]).astype(np.float32)
+            total = vals.sum(axis=0)
+            k = int(np.argmax(total))
+            i, j = divmod(k, len(off))
+            pose = (start[0] + off[i] * self.cell, start[1] + off[j] * self.cell, th)
+            found.append((float(total[i, j]), pose))
+        found.sort(key=lambda f: -f[0])
+        return [p for _, p in found[:keep]]
+
+
+def robust_match(
+    src: FloatArray,
+    ref: Reference,
+    guess: Pose,
+    match: Callable[[FloatArray, Target, Pose], IcpResult],
+    *,
+    search: bool = True,
+) -> RobustMatch:
+    """Match ``src`` onto ``ref`` from ``guess``, trying harder only when the fit fails.
+
+    Of the results, the most points on the reference's walls wins; within
+    ``SHARE_TIE`` of that the earliest start (the guess first) does: in a
+    corridor zero motion fits as well as the true step, and only the guess
+    knows the robot moved.
+    """
+    tried: list[tuple[IcpResult, Fit, str]] = []
+
+    def run(init: Pose, name: str) -> RobustMatch | None:
+        r = match(src, ref.target, init)
+        tried.append((r, ref.fit(transform(src, r.x, r.y, r.theta)), name))
+        return pick() if tried[-1][1].ok else None
+
+    def pick() -> RobustMatch:
+        top = max(f.share for _, f, _ in tried)
+        r, f, name = next(t for t in tried if t[1].share >= top - SHARE_TIE)
+        return RobustMatch(r, f, name, len(tried))
+
+    zero = (0.0, 0.0, 0.0)
+    starts: list[tuple[Pose, str]] = [(guess, "guess")]
+    if math.hypot(guess[0], guess[1]) > 1e-3 or abs(guess[2]) > 1e-3:
+        starts.append((zero, "zero"))
+    if search:
+        # several headings around both starts (ICP's basin is some tens of degrees)
+        starts += [
+            ((p[0], p[1], p[2] + math.radians(d)), "search")
+            for p, _ in list(starts)
+            for d in SEARCH_HEADINGS_DEG
+        ]
+    for init, name in starts:
+        if (done := run(init, name)) is not None:
+            return done
+    if search:
+        # the last resort: every heading, translations on a coarse grid
+        for init in ref.grid.best(src, zero, keep=4):
+            if (done := run(init, "correlative")) is not None:
+                return done
+    return pick()

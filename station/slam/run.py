@@ -1,0 +1,148 @@
+"""One entry point for both SLAM methods: front end, back end, one pose per scan.
+
+The front end is ICP odometry with the robust matcher
+(:mod:`station.lidar.frontend`); its guesses come from an odometry
+trajectory when one is given (any registered method, sampled at the scans),
+else constant velocity. ``graph`` optimises its keyframes with loop closures
+(:mod:`station.slam.graph`); ``rbpf`` runs the particle filter on the front
+end's steps as its odometry (:mod:`station.slam.rbpf`).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from shared.trajectory import Trajectory
+from station.lidar.deskew import deskew_along
+from station.lidar.icp import se2_matrix, se2_params
+from station.lidar.odometry import icp_odometry, relative
+from station.lidar.scans import FloatArray, Scan2D, poses_at
+
+Pose = tuple[float, float, float]
+METHODS = ("graph", "rbpf")
+Progress = Callable[[int, int], None]
+
+
+@dataclass
+class SlamResult:
+    method: str
+    trajectory: Trajectory  # one pose per scan, at the scan times
+    scans: list[Scan2D]  # the scans as mapped (de-skewed along the result for a session)
+    front: Trajectory  # the front end's poses
+    flagged: int  # front-end matches whose fit check failed
+    searched: int  # front-end matches that needed the search
+    seconds: float
+    closures: list[dict[str, object]] = field(default_factory=list)
+    keyframes: list[int] = field(default_factory=list)
+    neff: list[float] = field(default_factory=list)
+    resamples: int = 0
+
+    def summary(self) -> dict[str, object]:
+        n = len(self.trajectory)
+        acc = [c for c in self.closures if c["accepted"]]
+        return {
+            "method": self.method,
+            "scans": n,
+            "keyframes": len(self.keyframes),
+            "front_end": {"flagged": self.flagged, "searched": self.searched},
+            "loop_closures": {
+                "accepted": len(acc),
+                "rejected": len(self.closures) - len(acc),
+                "list": self.closures,
+            },
+            "neff": self.neff,
+            "resamples": self.resamples,
+            "seconds": self.seconds,
+            "ms_per_scan": 1000 * self.seconds / max(n, 1),
+            "scans_per_s": n / self.seconds if self.seconds > 0 else None,
+        }
+
+
+def front_end(
+    scans: list[Scan2D], t_ns: np.ndarray, odometry: Trajectory | None
+) -> tuple[Trajectory, list[bool], int]:
+    """The robust ICP chain; guesses from ``odometry`` when given."""
+    guess = None
+    if odometry is not None:
+        od = poses_at(odometry, np.asarray(t_ns))
+        od = np.where(np.isfinite(od), od, 0.0)
+        lookup = {int(t): tuple(float(v) for v in p) for t, p in zip(t_ns, od, strict=True)}
+        stamps = np.asarray(t_ns, dtype=np.int64)
+
+        def guess(t: int) -> Pose:
+            k = min(int(np.searchsorted(stamps, t)), len(stamps) - 1)
+            return lookup[int(stamps[k])]  # type: ignore[return-value]
+
+    # scan to scan: on the keyframed logs a local map smears a wrong match over the next
+    # ten (measured on Orebro: 3 % of pairs off by > 20 cm scan to scan, 25 % to the map)
+    lo = icp_odometry(scans, t_ns, odom=guess, mode="scan_to_scan", robust=True)
+    return lo.trajectory, lo.flagged, lo.searched
+
+
+def _per_scan(front: FloatArray, keys: list[int], opt: FloatArray) -> FloatArray:
+    """Every scan's pose: its keyframe's optimised pose, then the front end's step from it."""
+    out = np.empty_like(front)
+    kf = 0
+    for k in range(len(front)):
+        while kf + 1 < len(keys) and keys[kf + 1] <= k:
+            kf += 1
+        m = se2_matrix(*opt[kf]) @ se2_matrix(*relative(tuple(front[keys[kf]]), tuple(front[k])))
+        out[k] = se2_params(m)
+    return out
+
+
+def run_slam(
+    scans: list[Scan2D],
+    t_ns: np.ndarray,
+    method: str = "graph",
+    *,
+    odometry: Trajectory | None = None,
+    particles: int = 30,
+    seed: int = 0,
+    progress: Progress | None = None,
+) -> SlamResult:
+    if method not in METHODS:
+        raise ValueError(f"unknown SLAM method {method!r} (one of {', '.join(METHODS)})")
+    if len(scans) < 2:
+        raise ValueError(f"SLAM needs at least 2 scans, has {len(scans)}")
+    t_ns = np.asarray(t_ns, dtype=np.int64)
+    t0 = time.perf_counter()
+    front, flagged, searched = front_end(scans, t_ns, odometry)
+    fp = np.column_stack((front.x, front.y, front.theta))
+    mapped = deskew_along(scans, front)
+    points = [s.points() for s in mapped]
+    res = SlamResult(method, front, mapped, front, sum(flagged), searched, 0.0)
+    if method == "graph":
+        from station.slam.graph import graph_slam
+
+        g = graph_slam(points, fp, flagged, progress=progress)
+        poses = _per_scan(fp, g.keyframes, g.poses)
+        res.keyframes = g.keyframes
+        res.closures = [
+            {
+                "i": g.keyframes[c.i],
+                "j": g.keyframes[c.j],
+                "share": round(c.share, 3),
+                "ratio": round(c.ratio, 3),
+                "accepted": c.accepted,
+            }
+            for c in g.closures
+        ]
+    else:
+        from station.slam.rbpf import rbpf_slam
+
+        r = rbpf_slam(mapped, fp, particles=particles, seed=seed, progress=progress)
+        poses = r.poses
+        res.neff = [round(v, 2) for v in r.neff]
+        res.resamples = r.resamples
+        res.keyframes = r.updates
+    res.trajectory = Trajectory(t_ns, poses[:, 0], poses[:, 1], np.unwrap(poses[:, 2]))
+    res.scans = deskew_along(scans, res.trajectory)
+    res.seconds = time.perf_counter() - t0
+    _ = math
+    return res
