@@ -654,6 +654,9 @@ def build_parser() -> argparse.ArgumentParser:
 
     add_import_parser(sub)
     add_map_parser(sub)
+    from station.slam.command import add_slam_parser
+
+    add_slam_parser(sub)
     return p
 
 

@@ -419,6 +419,7 @@ def save_png(
     *,
     title: str | None = None,
     dpi: int = 150,
+    links: Sequence[tuple[npt.ArrayLike, npt.ArrayLike]] = (),
 ) -> Path:
     """The map in grey (black occupied, white free, mid-grey unknown), trajectory in red."""
     from matplotlib.figure import Figure
@@ -441,6 +442,9 @@ def save_png(
         if len(t):
             ax.plot(t[:, 0], t[:, 1], "-", color="tab:red", linewidth=0.8)
             ax.plot(t[0, 0], t[0, 1], "o", color="tab:green", markersize=4)
+    for a, b in links:  # loop closures
+        (ax0, ay0), (bx0, by0) = np.asarray(a), np.asarray(b)
+        ax.plot([ax0, bx0], [ay0, by0], "-", color="tab:blue", linewidth=0.6)
     ax.set_xlabel("x [m]")
     ax.set_ylabel("y [m]")
     ax.set_aspect("equal")

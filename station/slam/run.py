@@ -10,7 +10,6 @@ end's steps as its odometry (:mod:`station.slam.rbpf`).
 
 from __future__ import annotations
 
-import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -26,6 +25,8 @@ from station.lidar.scans import FloatArray, Scan2D, poses_at
 Pose = tuple[float, float, float]
 METHODS = ("graph", "rbpf")
 Progress = Callable[[int, int], None]
+#: a progress callback every run reports to (the command's bar), when set
+PROGRESS: Progress | None = None
 
 
 @dataclass
@@ -111,6 +112,7 @@ def run_slam(
     if len(scans) < 2:
         raise ValueError(f"SLAM needs at least 2 scans, has {len(scans)}")
     t_ns = np.asarray(t_ns, dtype=np.int64)
+    progress = progress or PROGRESS
     t0 = time.perf_counter()
     front, flagged, searched = front_end(scans, t_ns, odometry)
     fp = np.column_stack((front.x, front.y, front.theta))
@@ -144,5 +146,4 @@ def run_slam(
     res.trajectory = Trajectory(t_ns, poses[:, 0], poses[:, 1], np.unwrap(poses[:, 2]))
     res.scans = deskew_along(scans, res.trajectory)
     res.seconds = time.perf_counter() - t0
-    _ = math
     return res
