@@ -57,6 +57,7 @@ ICP_DEFAULTS: dict[str, Any] = {
     "deskew": True,
     "deskew_passes": 2,
     "map_voxel": 0.03,
+    "robust": True,
 }
 _D = ICP_DEFAULTS
 #: warn when more than this share of the matches is degenerate (corridor-like)
@@ -106,6 +107,10 @@ class IcpParams(MethodParams):
     map_voxel_m: float = param(
         _D["map_voxel"], "m, the local map keeps one mean point per cell this size; 0: all", ge=0
     )
+    robust: bool = param(
+        _D["robust"],
+        "judge each match by its fit; from zero motion and a search when it fails (flagged)",
+    )
 
 
 @dataclass(frozen=True)
@@ -146,6 +151,7 @@ def _icp_kwargs(data: OdometryInput, p: IcpParams) -> dict[str, Any]:
         "deskew_passes": p.deskew_passes,
         "gyro": _gyro(data, p) if p.deskew and p.deskew_gyro else None,
         "map_voxel": p.map_voxel_m,
+        "robust": p.robust,
     }
 
 
@@ -180,6 +186,13 @@ def _warn_quality(data: OdometryInput, lo: LidarOdometry, p: IcpParams) -> None:
         warnings.warn(
             f"{data.name}: {failed} of {len(lo.results)} scan matches failed "
             "(too few pairs): their guesses were kept",
+            OdometryWarning,
+            stacklevel=3,
+        )
+    if any(lo.flagged):
+        warnings.warn(
+            f"{data.name}: {sum(lo.flagged)} of {len(lo.results)} scan matches failed the fit "
+            "check even after the search: kept, but not to be trusted",
             OdometryWarning,
             stacklevel=3,
         )

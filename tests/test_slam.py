@@ -1,0 +1,185 @@
+"""SLAM: the robust front end on a real keyframed log, stamps, a loop in a map-made world."""
+
+from __future__ import annotations
+
+import gzip
+import itertools
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from shared.trajectory import Trajectory
+from station.lidar.carmen import monotonic_times, read_carmen, scan_times_ns
+from station.lidar.geometry import raycast_grid
+from station.lidar.grid import OccupancyGrid, load_map_server, save_map_server
+from station.lidar.odometry import icp_odometry, relative
+from station.lidar.scans import Scan2D
+from station.slam.graph import LoopClosure, graph_slam
+from station.slam.run import front_end, run_slam
+
+CARMEN = Path(__file__).resolve().parents[2] / "shared" / "data" / "carmen"
+OREBRO = CARMEN / "orebro-corrected.log.gz"
+
+
+def need(path: Path) -> Path:
+    if not path.exists():
+        pytest.skip(f"real CARMEN log missing: {path} (see ../shared/data/carmen/README.md)")
+    return path
+
+
+def _pair_errors(ref: np.ndarray, est: np.ndarray) -> np.ndarray:
+    out = []
+    for k in range(1, len(ref)):
+        d = relative(
+            relative(tuple(ref[k - 1]), tuple(ref[k])), relative(tuple(est[k - 1]), tuple(est[k]))
+        )
+        out.append(math.hypot(d[0], d[1]))
+    return np.array(out)
+
+
+def test_keyframed_log_is_matched_without_a_guess() -> None:
+    """Orebro keeps a scan every 1-3 m: plain ICP from constant velocity falls into wrong
+    minima on most pairs; the robust matcher (fit check, starts, search) does not."""
+    log = read_carmen(need(OREBRO))
+    scans = log.scans[:40]
+    t = scan_times_ns(scans)
+    ref = np.array([s.pose for s in scans])
+    plain = icp_odometry(scans, t, mode="scan_to_scan", robust=False).trajectory
+    robust = icp_odometry(scans, t, mode="scan_to_scan", robust=True)
+    tr = robust.trajectory
+    e_plain = _pair_errors(ref, np.column_stack((plain.x, plain.y, plain.theta)))
+    e_rob = _pair_errors(ref, np.column_stack((tr.x, tr.y, tr.theta)))
+    print(
+        f"orebro 40 scans: plain median {np.median(e_plain):.3f} m, off>20cm "
+        f"{np.mean(e_plain > 0.2):.0%}; robust {np.median(e_rob):.3f} m, "
+        f"{np.mean(e_rob > 0.2):.0%}, flagged {sum(robust.flagged)}"
+    )
+    assert np.median(e_plain) > 0.5  # the failure mode is there
+    assert np.median(e_rob) < 0.05
+    assert np.mean(e_rob > 0.2) < 0.1
+
+
+def test_backward_stamps_are_fixed_and_the_rest_kept(tmp_path: Path) -> None:
+    log = read_carmen(need(OREBRO))
+    lines = []
+    stamps = 1_000.0 + 0.1 * np.arange(40)
+    stamps[[7, 20, 21]] = [999.0, 1001.0, 1000.5]  # a clock that stepped back, thrice
+    with gzip.open(OREBRO, "rt") as f:
+        flaser = [ln for ln in f if ln.startswith("FLASER")][:40]
+    for ln, ts in zip(flaser, stamps, strict=True):
+        w = ln.split()
+        w[-3] = w[-1] = f"{ts:.6f}"
+        lines.append(" ".join(w))
+    p = tmp_path / "back.log"
+    p.write_text("\n".join(lines) + "\n")
+    scans = read_carmen(p).scans
+    t, changed = monotonic_times(np.array([s.t_ns for s in scans]))
+    assert changed == 3
+    assert np.all(np.diff(t) > 0)
+    own = np.array([s.t_ns for s in scans])
+    keep = np.ones(40, bool)
+    keep[[7, 20, 21]] = False
+    assert np.array_equal(t[keep], own[keep])
+    assert np.array_equal(scan_times_ns(scans), t)
+    assert len(log.scans) > 40
+
+
+def _floor(tmp_path: Path) -> OccupancyGrid:
+    """A 20 m x 12 m floor (a loop of corridors round a block of rooms) as a map_server map."""
+    res = 0.05
+    occ = np.zeros((int(12 / res), int(20 / res)), bool)
+
+    def box(x0: float, y0: float, x1: float, y1: float) -> None:
+        occ[int(y0 / res) : int(y1 / res) + 1, int(x0 / res) : int(x1 / res) + 1] = True
+
+    walls = [(0, 0, 20, 0.1), (0, 11.9, 20, 12), (0, 0, 0.1, 12), (19.9, 0, 20, 12)]
+    walls += [(3, 3, 17, 3.1), (3, 8.9, 17, 9), (3, 3, 3.1, 9), (16.9, 3, 17, 9)]
+    walls += [(8, 3, 8.1, 9), (12, 3, 12.1, 9)]  # rooms inside the block
+    for x in (5.0, 10.0, 14.5):  # pillars and doors' jambs: features along the corridors
+        walls += [(x, 0.1, x + 0.2, 0.6), (x, 11.4, x + 0.2, 11.9)]
+    for y in (5.0, 7.5):
+        walls += [(0.1, y, 0.6, y + 0.2), (19.4, y, 19.9, y + 0.2)]
+    for w in walls:
+        box(*w)
+    lo = np.where(occ, 4.0, -4.0)
+    save_map_server(OccupancyGrid(res, (0.0, 0.0), lo), tmp_path, "floor")
+    return load_map_server(tmp_path / "floor.yaml")
+
+
+def _loop_path() -> np.ndarray:
+    """Round the corridor loop once at 0.25 m a scan, back to the start."""
+    corners = np.array([(1.5, 1.5), (18.5, 1.5), (18.5, 10.5), (1.5, 10.5), (1.5, 1.5)])
+    pts = []
+    for a, b in itertools.pairwise(corners):
+        n = int(np.hypot(*(b - a)) / 0.25)
+        th = math.atan2(b[1] - a[1], b[0] - a[0])
+        pts += [(a[0] + (b[0] - a[0]) * i / n, a[1] + (b[1] - a[1]) * i / n, th) for i in range(n)]
+    return np.array(pts)
+
+
+def _world_scans(grid: OccupancyGrid, path: np.ndarray, seed: int) -> list[Scan2D]:
+    rng = np.random.default_rng(seed)
+    angles = np.linspace(-math.pi, math.pi, 360, endpoint=False)
+    occ = grid.occupied()
+    out = []
+    for k, p in enumerate(path):
+        r = raycast_grid(occ, grid.origin, grid.resolution, tuple(p), angles, 8.0)
+        r = np.where(r > 0, r + rng.normal(0, 0.01, len(r)), 0.0)
+        out.append(Scan2D(k * 100_000_000, angles, r, 8.0))
+    return out
+
+
+def test_loop_in_a_map_made_world_is_closed_and_a_false_closure_has_no_effect(
+    tmp_path: Path,
+) -> None:
+    grid = _floor(tmp_path)
+    path = _loop_path()
+    scans = _world_scans(grid, path, 1)
+    t = np.array([s.t_ns for s in scans])
+    # dead reckoning with a heading bias: drifts metres round the loop
+    rng = np.random.default_rng(2)
+    od: list[tuple[float, float, float]] = [(path[0, 0], path[0, 1], path[0, 2])]
+    for k in range(1, len(path)):
+        st = relative(tuple(path[k - 1]), tuple(path[k]))
+        st = (st[0] * 1.03, st[1], st[2] + 0.004 + rng.normal(0, 0.002))
+        c, s = math.cos(od[-1][2]), math.sin(od[-1][2])
+        od.append(
+            (
+                od[-1][0] + c * st[0] - s * st[1],
+                od[-1][1] + s * st[0] + c * st[1],
+                od[-1][2] + st[2],
+            )
+        )
+    dr = np.array(od)
+    odo = Trajectory(t, dr[:, 0], dr[:, 1], dr[:, 2])
+    dead = relative(od[0], od[-1])
+    true_end = relative(tuple(path[0]), tuple(path[-1]))
+    drift = math.hypot(dead[0] - true_end[0], dead[1] - true_end[1])
+    assert drift > 0.5
+    res = run_slam(scans, t, "graph", odometry=odo)
+    tr = res.trajectory
+    est_end = relative((tr.x[0], tr.y[0], tr.theta[0]), (tr.x[-1], tr.y[-1], tr.theta[-1]))
+    err = math.hypot(est_end[0] - true_end[0], est_end[1] - true_end[1])
+    acc = [c for c in res.closures if c["accepted"]]
+    fr = res.front
+    f_end = relative((fr.x[0], fr.y[0], fr.theta[0]), (fr.x[-1], fr.y[-1], fr.theta[-1]))
+    f_err = math.hypot(f_end[0] - true_end[0], f_end[1] - true_end[1])
+    print(
+        f"end-to-start error: dead reckoning {drift:.2f} m, front end {f_err:.3f} m, "
+        f"graph {err:.3f} m ({len(acc)} closures)"
+    )
+    assert acc
+    assert err < 0.05
+    # a false closure planted: "the last keyframe is where the 40th was" (metres away)
+    front, flagged, _ = front_end(scans, t, odo)
+    fp = np.column_stack((front.x, front.y, front.theta))
+    pts = [s.points() for s in scans]
+    clean = graph_slam(pts, fp, flagged)
+    n = len(clean.keyframes) - 1
+    false = LoopClosure(40, n, (0.3, -0.2, 0.5), 1.0, 1.0, planted=True)
+    bent = graph_slam(pts, fp, flagged, planted=[false])
+    assert not false.accepted  # rejected after optimisation
+    moved = np.hypot(*(bent.poses[:, :2] - clean.poses[:, :2]).T)
+    assert moved.max() < 0.02
