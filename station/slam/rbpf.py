@@ -28,8 +28,8 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
-from scipy.ndimage import maximum_filter
 
+from station.lidar.grid import L_FREE, L_MAX, L_MIN, L_OCC
 from station.lidar.icp import se2_matrix, se2_params
 from station.lidar.odometry import relative
 from station.lidar.scans import FloatArray, Scan2D
@@ -37,8 +37,9 @@ from station.slam.tiles import TileMap
 
 Pose = tuple[float, float, float]
 RES = 0.05
-MATCH_POINTS = 90  # end points the likelihood is scored on (every n-th beam)
+MATCH_POINTS = 60  # end points the likelihood is scored on (every n-th beam)
 MAX_RANGE = 15.0  # m: beams longer than this neither map nor match (GMapping's maxUrange)
+MARGIN_M = 0.5  # around a scan's dense patch
 
 
 @dataclass
@@ -47,6 +48,7 @@ class Particle:
     map: TileMap
     path: list[Pose] = field(default_factory=list)  # pose at every scan
     logw: float = 0.0
+    local: _Local | None = field(default=None, repr=False)  # its map near this scan
 
 
 @dataclass
@@ -62,31 +64,76 @@ def _compose(a: Pose, b: Pose) -> Pose:
     return se2_params(se2_matrix(*a) @ se2_matrix(*b))
 
 
-class _Field:
-    """The particle's map near the scan as a likelihood field: blurred hits, dense."""
+class _Local:
+    """A particle's map around one scan, dense: the likelihood field and the update.
 
-    def __init__(self, tm: TileMap, centre: Pose, reach: float) -> None:
-        n = int(reach / RES) + 4
-        self.x0 = math.floor(centre[0] / RES) - n
-        self.y0 = math.floor(centre[1] / RES) - n
-        occ = (tm.patch(self.x0, self.y0, 2 * n, 2 * n) > 0).astype(np.float32)
-        self.f = np.maximum(occ, 0.5 * maximum_filter(occ, size=3))
-        self.n2 = 2 * n
+    The patch covers the scan's end points at the guess plus ``MARGIN_M``;
+    matching moves the pose by centimetres, so the update at the matched pose
+    lands in it too (a beam leaving it is cut at its edge).
+    """
+
+    def __init__(self, tm: TileMap, guess: Pose, pts: FloatArray) -> None:
+        c, s = math.cos(guess[2]), math.sin(guess[2])
+        wx = guess[0] + c * pts[:, 0] - s * pts[:, 1]
+        wy = guess[1] + s * pts[:, 0] + c * pts[:, 1]
+        m = int(MARGIN_M / RES)
+        self.x0 = math.floor(min(wx.min(), guess[0]) / RES) - m
+        self.y0 = math.floor(min(wy.min(), guess[1]) / RES) - m
+        self.w = math.floor(max(wx.max(), guess[0]) / RES) + m - self.x0
+        self.h = math.floor(max(wy.max(), guess[1]) / RES) + m - self.y0
+        self.tm = tm
+        self.lo = tm.patch(self.x0, self.y0, self.w, self.h)
+        occ = (self.lo > 0).astype(np.float32)
+        near = occ.copy()  # 3 x 3 maximum by shifted slices (separable)
+        near[1:] = np.maximum(near[1:], occ[:-1])
+        near[:-1] = np.maximum(near[:-1], occ[1:])
+        row = near.copy()
+        near[:, 1:] = np.maximum(near[:, 1:], row[:, :-1])
+        near[:, :-1] = np.maximum(near[:, :-1], row[:, 1:])
+        self.logf = np.log(0.05 + np.maximum(occ, 0.5 * near))
+
+    def cells(self, x: FloatArray, y: FloatArray) -> tuple[np.ndarray, np.ndarray]:
+        # minimum / maximum in place: np.clip's wrapper costs more than the work here
+        ix = np.floor(x * (1 / RES)).astype(np.intp)
+        iy = np.floor(y * (1 / RES)).astype(np.intp)
+        ix -= self.x0
+        iy -= self.y0
+        np.minimum(np.maximum(ix, 0, out=ix), self.w - 1, out=ix)
+        np.minimum(np.maximum(iy, 0, out=iy), self.h - 1, out=iy)
+        return ix, iy
 
     def score(self, poses: FloatArray, pts: FloatArray) -> FloatArray:
         """Log-likelihood of ``pts`` (sensor frame) at each of ``poses`` (k x 3)."""
         c, s = np.cos(poses[:, 2])[:, None], np.sin(poses[:, 2])[:, None]
-        wx = poses[:, 0:1] + c * pts[:, 0] - s * pts[:, 1]
-        wy = poses[:, 1:2] + s * pts[:, 0] + c * pts[:, 1]
-        ix = np.clip(np.floor(wx / RES).astype(np.intp) - self.x0, 0, self.n2 - 1)
-        iy = np.clip(np.floor(wy / RES).astype(np.intp) - self.y0, 0, self.n2 - 1)
-        return np.asarray(np.log(0.05 + self.f[iy, ix]).sum(axis=1), dtype=np.float64)
+        ix, iy = self.cells(
+            poses[:, 0:1] + c * pts[:, 0] - s * pts[:, 1],
+            poses[:, 1:2] + s * pts[:, 0] + c * pts[:, 1],
+        )
+        return np.asarray(self.logf.ravel()[iy * self.w + ix].sum(axis=1), dtype=np.float64)
+
+    def integrate(self, pose: Pose, pts: FloatArray) -> None:
+        """The scan at ``pose`` into the map: cells along beams free, end cells occupied."""
+        c, s = math.cos(pose[2]), math.sin(pose[2])
+        wx = pose[0] + c * pts[:, 0] - s * pts[:, 1]
+        wy = pose[1] + s * pts[:, 0] + c * pts[:, 1]
+        n = np.maximum((np.hypot(pts[:, 0], pts[:, 1]) / RES).astype(np.intp), 1)
+        f = np.repeat(n, n)
+        f = (np.arange(len(f)) - np.repeat(np.cumsum(n) - n, n)) / f  # 0..1 along each beam
+        b = np.repeat(np.arange(len(pts)), n)
+        fx, fy = self.cells(pose[0] + f * (wx[b] - pose[0]), pose[1] + f * (wy[b] - pose[1]))
+        ox, oy = self.cells(wx, wy)
+        delta = np.zeros_like(self.lo)
+        delta[fy, fx] = L_FREE
+        delta[oy, ox] = L_OCC  # an end cell is not also cleared by its own scan
+        touched = delta != 0
+        self.lo[touched] = np.clip(self.lo[touched] + delta[touched], L_MIN, L_MAX)
+        self.tm.write_patch(self.x0, self.y0, self.lo, touched)
 
 
 _STEPS = np.array([(dx, dy, dt) for dx in (-1, 0, 1) for dy in (-1, 0, 1) for dt in (-1, 0, 1)])
 
 
-def _hill_climb(fld: _Field, start: Pose, pts: FloatArray) -> tuple[Pose, float]:
+def _hill_climb(fld: _Local, start: Pose, pts: FloatArray) -> tuple[Pose, float]:
     best = np.array(start, dtype=np.float64)
     best_s = float(fld.score(best[None], pts)[0])
     step = np.array([0.1, 0.1, math.radians(2.0)])
@@ -125,7 +172,8 @@ def rbpf_slam(
         pts_all.append(xy[np.hypot(xy[:, 0], xy[:, 1]) <= MAX_RANGE])
     first = TileMap(RES)
     start: Pose = (float(odometry[0, 0]), float(odometry[0, 1]), float(odometry[0, 2]))
-    first.integrate(start, pts_all[0])
+    if len(pts_all[0]):
+        _Local(first, start, pts_all[0]).integrate(start, pts_all[0])
     ps = [Particle(start, first.child() if i else first, [start]) for i in range(particles)]
     neff: list[float] = []
     updates = [0]
@@ -144,7 +192,6 @@ def rbpf_slam(
         last_odom = (float(odometry[k, 0]), float(odometry[k, 1]), float(odometry[k, 2]))
         pts = pts_all[k]
         sub = pts[:: max(1, len(pts) // MATCH_POINTS)]
-        reach = float(np.max(np.hypot(sub[:, 0], sub[:, 1]))) if len(sub) else 1.0
         st = (srr * dist + srt * turn, srr * dist + srt * turn, str_ * dist + stt * turn)
         for p in ps:
             drawn = (
@@ -153,9 +200,9 @@ def rbpf_slam(
                 step[2] + rng.normal(0, st[2]),
             )
             guess = _compose(p.pose, drawn)
-            if len(sub) >= 10:
-                fld = _Field(p.map, guess, reach)
-                p.pose, ll = _hill_climb(fld, guess, sub)
+            p.local = _Local(p.map, guess, pts) if len(pts) else None
+            if p.local is not None and len(sub) >= 10:
+                p.pose, ll = _hill_climb(p.local, guess, sub)
                 p.logw += ll / max(len(sub), 1) * 10.0  # tempered: scans are not independent
             else:
                 p.pose = guess
@@ -176,13 +223,19 @@ def rbpf_slam(
                 # the first child keeps the parent's map; the others share its tiles
                 m = src.map if int(i) not in taken else src.map.child()
                 taken.add(int(i))
-                new.append(Particle(src.pose, m, list(src.path), 0.0))
+                child = Particle(src.pose, m, list(src.path), 0.0)
+                # the parent's dense patch is reused only by the child keeping its map
+                child.local = src.local if m is src.map else None
+                new.append(child)
             ps = new
         else:
             for p, wi in zip(ps, w, strict=True):
                 p.logw = math.log(max(float(wi), 1e-300))
         for p in ps:
-            p.map.integrate(p.pose, pts)
+            if len(pts):
+                local = p.local if p.local is not None else _Local(p.map, p.pose, pts)
+                local.integrate(p.pose, pts)
+            p.local = None
             p.path.append(p.pose)
         updates.append(k)
         if progress is not None:

@@ -1,0 +1,226 @@
+"""SLAM figures on every real CARMEN log (prints them, asserts nothing).
+
+For each log in ``../shared/data/carmen/`` and each of: the robust front end
+alone (``front``), graph SLAM (``graph``), the particle filter (``rbpf``,
+30 particles, on the first ``--rbpf-scans`` scans: it is far slower) and
+KISS-ICP as the front-end baseline (scans stacked in three layers, z = -0.5,
+0, 0.5 m, so its 3-D registration is constrained; no guess, as ours):
+
+- consecutive-scan error against the corrected poses: translation median and
+  p95 (cm), rotation median (deg), share of pairs off by more than 20 cm;
+- ATE (RMSE after an SE(2) fit) against the corrected poses;
+- map agreement both ways with the map from the corrected poses (5 cm cells,
+  occupied cells within one cell);
+- scans per second on one core, and the peak resident memory of the run.
+
+Each (log, method) runs in a child process pinned to one core, so its time
+and peak memory are its own. Goals (issue 14): front end median <= 2 cm and
+<= 0.5 deg with < 1 % of pairs off by > 20 cm; graph ATE <= 10 cm indoors
+(<= 50 cm on the campus) with map agreement >= 95 % both ways; rbpf ATE
+<= 30 cm; graph >= 20 scans/s, rbpf >= 5 scans/s.
+
+    python bench/slam.py [--logs aces,seattle] [--methods front,graph,rbpf,kiss]
+                         [--rbpf-scans 120]
+"""
+
+from __future__ import annotations
+
+import os
+
+for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ[_var] = "1"
+
+import argparse  # noqa: E402
+import json  # noqa: E402
+import math  # noqa: E402
+import resource  # noqa: E402
+import subprocess  # noqa: E402
+import sys  # noqa: E402
+import time  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+import numpy as np  # noqa: E402
+from rich.console import Console  # noqa: E402
+from rich.table import Table  # noqa: E402
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+CARMEN = REPO.parent / "shared" / "data" / "carmen"
+METHODS = ("front", "graph", "rbpf", "kiss")
+
+from shared.trajectory import Trajectory  # noqa: E402
+from station.evaluation import align_se2  # noqa: E402
+from station.lidar.carmen import read_carmen, scan_times_ns  # noqa: E402
+from station.lidar.grid import OccupancyGrid, map_agreement  # noqa: E402
+from station.lidar.odometry import relative  # noqa: E402
+from station.lidar.scans import Scan2D  # noqa: E402
+
+
+def kiss_poses(scans: list[Scan2D]) -> np.ndarray:
+    from kiss_icp.config import KISSConfig
+    from kiss_icp.kiss_icp import KissICP
+
+    cfg = KISSConfig()
+    cfg.data.deskew = False
+    cfg.data.max_range = 50.0
+    cfg.mapping.voxel_size = 0.25
+    k = KissICP(cfg)
+    out = []
+    for s in scans:
+        p = s.points()
+        f = np.vstack([np.column_stack((p, np.full(len(p), z))) for z in (-0.5, 0.0, 0.5)])
+        k.register_frame(f, np.zeros(len(f)))
+        m = k.last_pose
+        out.append((m[0, 3], m[1, 3], math.atan2(m[1, 0], m[0, 0])))
+    return np.array(out)
+
+
+def one(log_path: Path, method: str, rbpf_scans: int) -> dict[str, object]:
+    from station.slam.run import front_end, run_slam
+
+    log = read_carmen(log_path)
+    scans = log.scans[:rbpf_scans] if method == "rbpf" else log.scans
+    t = scan_times_ns(scans)
+    t0 = time.process_time()
+    extra: dict[str, object] = {}
+    if method == "front":
+        tr, flagged, _ = front_end(scans, t, None)
+        est = np.column_stack((tr.x, tr.y, tr.theta))
+        extra["flagged"] = sum(flagged)
+    elif method == "kiss":
+        est = kiss_poses(scans)
+    else:
+        r = run_slam(scans, t, method, particles=30)
+        est = np.column_stack((r.trajectory.x, r.trajectory.y, r.trajectory.theta))
+        s = r.summary()
+        lc = s["loop_closures"]
+        assert isinstance(lc, dict)
+        extra = {"accepted": lc["accepted"], "rejected": lc["rejected"], "flagged": r.flagged}
+        if method == "rbpf":
+            extra["neff_min"] = min(r.neff) if r.neff else None
+            extra["resamples"] = r.resamples
+    secs = time.process_time() - t0
+    ref = np.array([s.pose for s in scans])
+    et, er = [], []
+    for k in range(1, len(ref)):
+        d = relative(
+            relative(tuple(ref[k - 1]), tuple(ref[k])), relative(tuple(est[k - 1]), tuple(est[k]))
+        )
+        et.append(math.hypot(d[0], d[1]))
+        er.append(abs(math.degrees(d[2])))
+    gt = Trajectory(t, ref[:, 0], ref[:, 1], np.unwrap(ref[:, 2]))
+    e = Trajectory(t, est[:, 0], est[:, 1], np.unwrap(est[:, 2]))
+    al = align_se2(gt, e).apply(e)
+    ate = float(np.sqrt(np.mean((al.x - gt.x) ** 2 + (al.y - gt.y) ** 2)))
+    ref_grid = OccupancyGrid.from_scans(scans, [tuple(p) for p in ref])  # type: ignore[misc]
+    poses = [(float(a), float(b), float(c)) for a, b, c in zip(al.x, al.y, al.theta, strict=True)]
+    est_grid = OccupancyGrid.from_scans(scans, poses, extent=ref_grid.extent)
+    a_in_b, b_in_a = map_agreement(est_grid, ref_grid)
+    return {
+        "log": log_path.name.split("-corrected")[0],
+        "method": method,
+        "scans": len(scans),
+        "med_cm": 100 * float(np.median(et)),
+        "p95_cm": 100 * float(np.percentile(et, 95)),
+        "med_deg": float(np.median(er)),
+        "off20": float(np.mean(np.array(et) > 0.2)),
+        "ate_m": ate,
+        "map_est_in_ref": a_in_b,
+        "map_ref_in_est": b_in_a,
+        "scans_per_s": len(scans) / secs if secs > 0 else float("nan"),
+        "peak_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+        **extra,
+    }
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--logs", default="", help="comma-separated log names (default: all)")
+    ap.add_argument("--methods", default=",".join(METHODS))
+    ap.add_argument("--rbpf-scans", type=int, default=120)
+    ap.add_argument("--one", nargs=2, metavar=("LOG", "METHOD"), help=argparse.SUPPRESS)
+    ap.add_argument("--json", type=Path, help="also write the rows here")
+    args = ap.parse_args()
+    if args.one:
+        if hasattr(os, "sched_setaffinity"):
+            os.sched_setaffinity(0, {sorted(os.sched_getaffinity(0))[0]})
+        print(json.dumps(one(Path(args.one[0]), args.one[1], args.rbpf_scans)))
+        return 0
+    if not CARMEN.is_dir():
+        print(f"no logs: {CARMEN} is missing (see its README)")
+        return 1
+    names = [n for n in args.logs.split(",") if n]
+    logs = sorted(
+        p for p in CARMEN.glob("*.log.gz") if not names or p.name.split("-corr")[0] in names
+    )
+    methods = [m for m in args.methods.split(",") if m]
+    console = Console(width=160)
+    rows: list[dict[str, object]] = []
+    for log in logs:
+        for m in methods:
+            cmd = [
+                sys.executable,
+                __file__,
+                "--one",
+                str(log),
+                m,
+                "--rbpf-scans",
+                str(args.rbpf_scans),
+            ]
+            env = {**os.environ, "PYTHONPATH": str(REPO)}
+            r = subprocess.run(cmd, capture_output=True, text=True, env=env, check=False)
+            if r.returncode != 0:
+                console.print(
+                    f"[red]{log.name} {m} failed:[/red] {r.stderr.strip().splitlines()[-1:]}"
+                )
+                continue
+            row = json.loads(r.stdout.strip().splitlines()[-1])
+            rows.append(row)
+            console.print(
+                f"{row['log']:18} {m:6} {row['scans']:5} scans  med {row['med_cm']:6.2f} cm "
+                f"{row['med_deg']:.2f} deg  off20 {100 * row['off20']:5.1f} %  "
+                f"ATE {row['ate_m']:.3f} m  "
+                f"map {100 * row['map_est_in_ref']:.0f}/{100 * row['map_ref_in_est']:.0f} %  "
+                f"{row['scans_per_s']:.1f} scans/s  {row['peak_mb']:.0f} MB"
+            )
+    table = Table(
+        title=f"SLAM on the real CARMEN logs (one core; rbpf on the first {args.rbpf_scans} scans)"
+    )
+    for c in (
+        "log",
+        "method",
+        "scans",
+        "median cm / deg",
+        "p95 cm",
+        "off > 20 cm",
+        "ATE m",
+        "map est>ref / ref>est",
+        "scans/s",
+        "peak MB",
+        "loops acc/rej",
+    ):
+        table.add_column(c, justify="right")
+    for row in rows:
+        loops = f"{row['accepted']}/{row['rejected']}" if "accepted" in row else ""
+        table.add_row(
+            str(row["log"]),
+            str(row["method"]),
+            str(row["scans"]),
+            f"{row['med_cm']:.2f} / {row['med_deg']:.2f}",
+            f"{row['p95_cm']:.1f}",
+            f"{100 * float(row['off20']):.1f} %",
+            f"{row['ate_m']:.3f}",  # type: ignore[arg-type]
+            f"{100 * float(row['map_est_in_ref']):.1f} / "  # type: ignore[arg-type]
+            f"{100 * float(row['map_ref_in_est']):.1f} %",  # type: ignore[arg-type]
+            f"{row['scans_per_s']:.1f}",
+            f"{row['peak_mb']:.0f}",
+            loops,
+        )
+    console.print(table)
+    if args.json:
+        args.json.write_text(json.dumps(rows, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
