@@ -140,10 +140,12 @@ def main() -> int:
     ap.add_argument("--rbpf-scans", type=int, default=120)
     ap.add_argument("--one", nargs=2, metavar=("LOG", "METHOD"), help=argparse.SUPPRESS)
     ap.add_argument("--json", type=Path, help="also write the rows here")
+    ap.add_argument("--jobs", type=int, default=1, help="children at once (each on one core)")
     args = ap.parse_args()
     if args.one:
         if hasattr(os, "sched_setaffinity"):
-            os.sched_setaffinity(0, {sorted(os.sched_getaffinity(0))[0]})
+            cores = sorted(os.sched_getaffinity(0))
+            os.sched_setaffinity(0, {cores[int(os.environ.get("BENCH_CORE", "0")) % len(cores)]})
         print(json.dumps(one(Path(args.one[0]), args.one[1], args.rbpf_scans)))
         return 0
     if not CARMEN.is_dir():
@@ -156,33 +158,43 @@ def main() -> int:
     methods = [m for m in args.methods.split(",") if m]
     console = Console(width=160)
     rows: list[dict[str, object]] = []
-    for log in logs:
-        for m in methods:
-            cmd = [
-                sys.executable,
-                __file__,
-                "--one",
-                str(log),
-                m,
-                "--rbpf-scans",
-                str(args.rbpf_scans),
-            ]
-            env = {**os.environ, "PYTHONPATH": str(REPO)}
-            r = subprocess.run(cmd, capture_output=True, text=True, env=env, check=False)
-            if r.returncode != 0:
-                console.print(
-                    f"[red]{log.name} {m} failed:[/red] {r.stderr.strip().splitlines()[-1:]}"
+    env = {**os.environ, "PYTHONPATH": str(REPO)}
+    todo = [(log, m) for log in logs for m in methods]
+    running: list[tuple[Path, str, subprocess.Popen[str]]] = []
+    # scans/s is CPU time (process_time), so children sharing the machine do not skew it
+    while todo or running:
+        while todo and len(running) < max(args.jobs, 1):
+            log, m = todo.pop(0)
+            cmd = [sys.executable, __file__, "--one", str(log), m]
+            cmd += ["--rbpf-scans", str(args.rbpf_scans)]
+            core = {"BENCH_CORE": str(len(running))}
+            running.append(
+                (
+                    log,
+                    m,
+                    subprocess.Popen(
+                        cmd,
+                        stdout=subprocess.PIPE,
+                        stderr=subprocess.PIPE,
+                        text=True,
+                        env=env | core,
+                    ),
                 )
-                continue
-            row = json.loads(r.stdout.strip().splitlines()[-1])
-            rows.append(row)
-            console.print(
-                f"{row['log']:18} {m:6} {row['scans']:5} scans  med {row['med_cm']:6.2f} cm "
-                f"{row['med_deg']:.2f} deg  off20 {100 * row['off20']:5.1f} %  "
-                f"ATE {row['ate_m']:.3f} m  "
-                f"map {100 * row['map_est_in_ref']:.0f}/{100 * row['map_ref_in_est']:.0f} %  "
-                f"{row['scans_per_s']:.1f} scans/s  {row['peak_mb']:.0f} MB"
             )
+        log, m, proc = running.pop(0)
+        out, err = proc.communicate()
+        if proc.returncode != 0:
+            console.print(f"[red]{log.name} {m} failed:[/red] {err.strip().splitlines()[-1:]}")
+            continue
+        row = json.loads(out.strip().splitlines()[-1])
+        rows.append(row)
+        console.print(
+            f"{row['log']:18} {m:6} {row['scans']:5} scans  med {row['med_cm']:6.2f} cm "
+            f"{row['med_deg']:.2f} deg  off20 {100 * row['off20']:5.1f} %  "
+            f"ATE {row['ate_m']:.3f} m  "
+            f"map {100 * row['map_est_in_ref']:.0f}/{100 * row['map_ref_in_est']:.0f} %  "
+            f"{row['scans_per_s']:.1f} scans/s  {row['peak_mb']:.0f} MB"
+        )
     table = Table(
         title=f"SLAM on the real CARMEN logs (one core; rbpf on the first {args.rbpf_scans} scans)"
     )

@@ -145,6 +145,8 @@ def test_registry_names_describes_and_parametrises_every_method() -> None:
         "calibrated",
         "icp",
         "generalized",
+        "slam-graph",
+        "slam-rbpf",
     }
     for name, m in METHODS.items():
         assert m.name == name and m.description and "\n" not in m.description
