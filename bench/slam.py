@@ -38,6 +38,7 @@ import subprocess  # noqa: E402
 import sys  # noqa: E402
 import time  # noqa: E402
 from pathlib import Path  # noqa: E402
+from typing import Any  # noqa: E402
 
 import numpy as np  # noqa: E402
 from rich.console import Console  # noqa: E402
@@ -46,7 +47,7 @@ from rich.table import Table  # noqa: E402
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 CARMEN = REPO.parent / "shared" / "data" / "carmen"
-METHODS = ("front", "graph", "rbpf", "kiss")
+METHODS = ("graph", "rbpf", "kiss")  # graph's child also gives the front end's row
 
 from shared.trajectory import Trajectory  # noqa: E402
 from station.evaluation import align_se2  # noqa: E402
@@ -75,31 +76,47 @@ def kiss_poses(scans: list[Scan2D]) -> np.ndarray:
     return np.array(out)
 
 
-def one(log_path: Path, method: str, rbpf_scans: int) -> dict[str, object]:
+def one(log_path: Path, method: str, rbpf_scans: int) -> list[dict[str, object]]:
+    """Rows for ``method`` on one log; ``graph`` also gives the front end's row (it runs it)."""
     from station.slam.run import front_end, run_slam
 
     log = read_carmen(log_path)
     scans = log.scans[:rbpf_scans] if method == "rbpf" else log.scans
     t = scan_times_ns(scans)
     t0 = time.process_time()
-    extra: dict[str, object] = {}
-    if method == "front":
-        tr, flagged, _ = front_end(scans, t, None)
-        est = np.column_stack((tr.x, tr.y, tr.theta))
-        extra["flagged"] = sum(flagged)
-    elif method == "kiss":
+    runs: list[tuple[str, np.ndarray, float, dict[str, object]]] = []
+    if method == "kiss":
         est = kiss_poses(scans)
+        runs.append(("kiss", est, time.process_time() - t0, {}))
     else:
-        r = run_slam(scans, t, method, particles=30)
-        est = np.column_stack((r.trajectory.x, r.trajectory.y, r.trajectory.theta))
-        s = r.summary()
-        lc = s["loop_closures"]
-        assert isinstance(lc, dict)
-        extra = {"accepted": lc["accepted"], "rejected": lc["rejected"], "flagged": r.flagged}
-        if method == "rbpf":
-            extra["neff_min"] = min(r.neff) if r.neff else None
-            extra["resamples"] = r.resamples
-    secs = time.process_time() - t0
+        fe = front_end(scans, t, None)
+        t_front = time.process_time() - t0
+        tr = fe[0]
+        fest = np.column_stack((tr.x, tr.y, tr.theta))
+        if method in ("front", "graph"):
+            runs.append(("front", fest, t_front, {"flagged": sum(fe[1])}))
+        if method != "front":
+            r = run_slam(scans, t, method, particles=30, front=fe)
+            est = np.column_stack((r.trajectory.x, r.trajectory.y, r.trajectory.theta))
+            lc = r.summary()["loop_closures"]
+            assert isinstance(lc, dict)
+            extra: dict[str, object] = {"accepted": lc["accepted"], "rejected": lc["rejected"]}
+            if method == "rbpf":
+                extra |= {"neff_min": min(r.neff, default=0), "resamples": r.resamples}
+                extra["map_mb"] = r.map_bytes / 1e6
+            runs.append((method, est, time.process_time() - t0, extra))
+    return [_row(log_path, scans, t, m, est, secs, extra) for m, est, secs, extra in runs]
+
+
+def _row(
+    log_path: Path,
+    scans: list[Scan2D],
+    t: np.ndarray,
+    method: str,
+    est: np.ndarray,
+    secs: float,
+    extra: dict[str, object],
+) -> dict[str, object]:
     ref = np.array([s.pose for s in scans])
     et, er = [], []
     for k in range(1, len(ref)):
@@ -112,7 +129,7 @@ def one(log_path: Path, method: str, rbpf_scans: int) -> dict[str, object]:
     e = Trajectory(t, est[:, 0], est[:, 1], np.unwrap(est[:, 2]))
     al = align_se2(gt, e).apply(e)
     ate = float(np.sqrt(np.mean((al.x - gt.x) ** 2 + (al.y - gt.y) ** 2)))
-    ref_grid = OccupancyGrid.from_scans(scans, [tuple(p) for p in ref])  # type: ignore[misc]
+    ref_grid = OccupancyGrid.from_scans(scans, [(float(a), float(b), float(c)) for a, b, c in ref])
     poses = [(float(a), float(b), float(c)) for a, b, c in zip(al.x, al.y, al.theta, strict=True)]
     est_grid = OccupancyGrid.from_scans(scans, poses, extent=ref_grid.extent)
     a_in_b, b_in_a = map_agreement(est_grid, ref_grid)
@@ -186,17 +203,29 @@ def main() -> int:
         if proc.returncode != 0:
             console.print(f"[red]{log.name} {m} failed:[/red] {err.strip().splitlines()[-1:]}")
             continue
-        row = json.loads(out.strip().splitlines()[-1])
-        rows.append(row)
-        console.print(
-            f"{row['log']:18} {m:6} {row['scans']:5} scans  med {row['med_cm']:6.2f} cm "
-            f"{row['med_deg']:.2f} deg  off20 {100 * row['off20']:5.1f} %  "
-            f"ATE {row['ate_m']:.3f} m  "
-            f"map {100 * row['map_est_in_ref']:.0f}/{100 * row['map_ref_in_est']:.0f} %  "
-            f"{row['scans_per_s']:.1f} scans/s  {row['peak_mb']:.0f} MB"
-        )
+        for row in json.loads(out.strip().splitlines()[-1]):
+            rows.append(row)
+            _line(console, row)
+    _table(console, rows, args.rbpf_scans)
+    if args.json:
+        args.json.write_text(json.dumps(rows, indent=1))
+    return 0
+
+
+def _line(console: Console, row: dict[str, Any]) -> None:
+    m = row["method"]
+    console.print(
+        f"{row['log']:18} {m:6} {row['scans']:5} scans  med {row['med_cm']:6.2f} cm "
+        f"{row['med_deg']:.2f} deg  off20 {100 * row['off20']:5.1f} %  "
+        f"ATE {row['ate_m']:.3f} m  "
+        f"map {100 * row['map_est_in_ref']:.0f}/{100 * row['map_ref_in_est']:.0f} %  "
+        f"{row['scans_per_s']:.1f} scans/s  {row['peak_mb']:.0f} MB"
+    )
+
+
+def _table(console: Console, rows: list[dict[str, Any]], rbpf_scans: int) -> None:
     table = Table(
-        title=f"SLAM on the real CARMEN logs (one core; rbpf on the first {args.rbpf_scans} scans)"
+        title=f"SLAM on the real CARMEN logs (one core; rbpf on the first {rbpf_scans} scans)"
     )
     for c in (
         "log",
@@ -221,17 +250,14 @@ def main() -> int:
             f"{row['med_cm']:.2f} / {row['med_deg']:.2f}",
             f"{row['p95_cm']:.1f}",
             f"{100 * float(row['off20']):.1f} %",
-            f"{row['ate_m']:.3f}",  # type: ignore[arg-type]
-            f"{100 * float(row['map_est_in_ref']):.1f} / "  # type: ignore[arg-type]
-            f"{100 * float(row['map_ref_in_est']):.1f} %",  # type: ignore[arg-type]
+            f"{row['ate_m']:.3f}",
+            f"{100 * float(row['map_est_in_ref']):.1f} / "
+            f"{100 * float(row['map_ref_in_est']):.1f} %",
             f"{row['scans_per_s']:.1f}",
             f"{row['peak_mb']:.0f}",
             loops,
         )
     console.print(table)
-    if args.json:
-        args.json.write_text(json.dumps(rows, indent=1))
-    return 0
 
 
 if __name__ == "__main__":

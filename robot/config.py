@@ -162,6 +162,9 @@ class SimLidarConfig(_Strict):
     max_range: Pos = 8.0
     min_range: NonNeg = 0.15
     dropout: Fraction = 0.01  # share of beams with no return
+    # a ROS map_server YAML: the LiDAR sees its occupied cells instead of the arena's walls
+    # (a floor bigger than the arena; the camera still sees only the arena)
+    world_map: str = ""
 
 
 class SimConfig(_Strict):
@@ -238,6 +241,13 @@ def config_from_dict(data: dict[str, Any], source: str = "<config>") -> Config:
             f"{source}: session.rate_hz: {cfg.session.rate_hz} Hz is faster than the camera's "
             f"{cfg.devices.camera.fps} fps (one record per camera frame)"
         )
+    if cfg.sim.lidar.world_map:
+        from shared.occupancy_map import read_map_server
+
+        try:  # read once here, so a bad map stops start-up in one line, not mid-run
+            read_map_server(cfg.sim.lidar.world_map)
+        except (OSError, ValueError) as e:
+            raise ConfigError(f"{source}: sim.lidar.world_map: {e}") from None
     return cfg
 
 

@@ -10,9 +10,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from shared.occupancy_map import raycast_occupied
 from shared.trajectory import Trajectory
 from station.lidar.carmen import monotonic_times, read_carmen, scan_times_ns
-from station.lidar.geometry import raycast_grid
 from station.lidar.grid import OccupancyGrid, load_map_server, save_map_server
 from station.lidar.odometry import icp_odometry, relative
 from station.lidar.scans import Scan2D
@@ -125,7 +125,7 @@ def _world_scans(grid: OccupancyGrid, path: np.ndarray, seed: int) -> list[Scan2
     occ = grid.occupied()
     out = []
     for k, p in enumerate(path):
-        r = raycast_grid(occ, grid.origin, grid.resolution, tuple(p), angles, 8.0)
+        r = raycast_occupied(occ, grid.origin, grid.resolution, p, angles, 8.0)
         r = np.where(r > 0, r + rng.normal(0, 0.01, len(r)), 0.0)
         out.append(Scan2D(k * 100_000_000, angles, r, 8.0))
     return out
@@ -183,3 +183,59 @@ def test_loop_in_a_map_made_world_is_closed_and_a_false_closure_has_no_effect(
     assert not false.accepted  # rejected after optimisation
     moved = np.hypot(*(bent.poses[:, :2] - clean.poses[:, :2]).T)
     assert moved.max() < 0.02
+
+
+def test_simulated_lidar_sees_the_walls_of_a_map_made_floor(tmp_path: Path) -> None:
+    """robotd simulate with sim.lidar.world_map: scans of the floor's walls, beyond the arena."""
+    from shared.session import SessionReader
+    from station.lidar.scans import session_scans
+    from tests.conftest import robotd
+
+    grid = _floor(tmp_path)
+    cfg = tmp_path / "floor.toml"
+    cfg.write_text(
+        '[devices.camera]\nbackend = "none"\n'
+        f'[sim.lidar]\nworld_map = "{tmp_path / "floor.yaml"}"\ndropout = 0.0\n'
+    )
+    script = tmp_path / "still.toml"
+    script.write_text("[[segments]]\nlinear = 0.0\nangular = 0.0\nduration = 3.0\n")
+    out = tmp_path / "s"
+    r = robotd(
+        "simulate",
+        "--duration",
+        "2",
+        "--no-camera",
+        "--config",
+        str(cfg),
+        "--drive-script",
+        str(script),
+        "--out",
+        str(out),
+        "-q",
+    )
+    assert r.returncode == 0, r.stderr
+    scans = session_scans(out)
+    truth = SessionReader(out).sim_truth()
+    assert scans and truth is not None
+    pose = np.array([truth.x[0], truth.y[0], truth.theta[0]])
+    s = scans[-1]
+    want = raycast_occupied(grid.occupied(), grid.origin, grid.resolution, pose, s.angles, 8.0)
+    both = (s.ranges > 0) & (want > 0)
+    assert both.mean() > 0.8
+    assert np.median(np.abs(s.ranges[both] - want[both])) < 0.03
+    assert s.ranges.max() > 6.0  # walls far beyond the camera's arena
+    bad = tmp_path / "bad.toml"
+    bad.write_text(f'[sim.lidar]\nworld_map = "{tmp_path / "missing.yaml"}"\n')
+    r = robotd(
+        "simulate",
+        "--duration",
+        "1",
+        "--no-camera",
+        "--config",
+        str(bad),
+        "--out",
+        str(tmp_path / "b"),
+        "-q",
+    )
+    assert r.returncode == 2 and "missing.yaml" in r.stderr
+    assert len(r.stderr.strip().splitlines()) == 1

@@ -8,7 +8,6 @@ The simulator's arena is a rectangle of walls; the station does not import
 from __future__ import annotations
 
 import numpy as np
-import numpy.typing as npt
 
 from station.lidar.scans import FloatArray
 
@@ -47,33 +46,3 @@ def wall_points(walls: FloatArray, spacing: float) -> FloatArray:
         s = np.linspace(0.0, 1.0, n)
         out.append(np.column_stack((x0 + s * (x1 - x0), y0 + s * (y1 - y0))))
     return np.vstack(out)
-
-
-def raycast_grid(
-    occupied: npt.NDArray[np.bool_],
-    origin: tuple[float, float],
-    resolution: float,
-    pose: tuple[float, float, float],
-    angles: FloatArray,
-    max_range: float,
-) -> FloatArray:
-    """Ranges from ``pose`` to the first occupied cell of a grid (a map_server map); 0 = none.
-
-    Every beam is marched in steps of a fifth of a cell, all beams at once,
-    so a floor of corridors and rooms read from a PGM is a world to simulate
-    scans in (``occupied[iy, ix]``, row 0 the lowest y, as OccupancyGrid).
-    """
-    step = resolution / 5
-    r = np.arange(step, max_range, step)
-    ang = pose[2] + np.asarray(angles, dtype=np.float64)
-    x = pose[0] + np.cos(ang)[:, None] * r
-    y = pose[1] + np.sin(ang)[:, None] * r
-    ix = np.floor((x - origin[0]) / resolution).astype(np.intp)
-    iy = np.floor((y - origin[1]) / resolution).astype(np.intp)
-    h, w = occupied.shape
-    inside = (ix >= 0) & (ix < w) & (iy >= 0) & (iy < h)
-    hit = np.zeros_like(inside)
-    hit[inside] = occupied[iy[inside], ix[inside]]
-    first = np.argmax(hit, axis=1)
-    out = np.where(hit.any(axis=1), r[first], 0.0)
-    return np.asarray(out, dtype=np.float64)

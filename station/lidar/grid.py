@@ -26,6 +26,7 @@ from pathlib import Path
 import numpy as np
 import numpy.typing as npt
 
+from shared.occupancy_map import read_map_server
 from station.lidar.scans import FloatArray, Scan2D
 
 Pose = tuple[float, float, float]
@@ -328,85 +329,17 @@ def save_map_server(
     return pgm, yml
 
 
-def _read_yaml(text: str) -> dict[str, object]:
-    try:
-        import yaml
-    except ImportError:  # pragma: no cover - yaml is usually there
-        yaml = None
-    if yaml is not None:
-        data = yaml.safe_load(text)
-        if not isinstance(data, dict):
-            raise ValueError("map YAML is not a mapping")
-        return {str(k): v for k, v in data.items()}
-    out: dict[str, object] = {}
-    for raw in text.splitlines():
-        line = raw.split("#", 1)[0].strip()
-        if not line or ":" not in line:
-            continue
-        key, val = (part.strip() for part in line.split(":", 1))
-        if val.startswith("["):
-            out[key] = [float(v) for v in val.strip("[]").split(",") if v.strip()]
-        else:
-            out[key] = val.strip("'\"")
-    return out
-
-
-def _read_pgm(path: Path) -> npt.NDArray[np.uint8]:
-    data = path.read_bytes()
-    tokens: list[bytes] = []
-    pos = 0
-    while len(tokens) < 4:
-        while pos < len(data) and data[pos : pos + 1].isspace():
-            pos += 1
-        if data[pos : pos + 1] == b"#":
-            while pos < len(data) and data[pos : pos + 1] not in (b"\n", b"\r"):
-                pos += 1
-            continue
-        start = pos
-        while pos < len(data) and not data[pos : pos + 1].isspace():
-            pos += 1
-        if start == pos:
-            raise ValueError(f"{path}: truncated PGM header")
-        tokens.append(data[start:pos])
-    pos += 1  # the single whitespace byte after maxval
-    if tokens[0] != b"P5":
-        raise ValueError(f"{path}: not a binary PGM (P5), magic {tokens[0]!r}")
-    w, h, maxval = int(tokens[1]), int(tokens[2]), int(tokens[3])
-    if maxval > 255:
-        raise ValueError(f"{path}: 16-bit PGM not supported")
-    pix = np.frombuffer(data, dtype=np.uint8, count=w * h, offset=pos)
-    return pix.reshape(h, w)
-
-
 def load_map_server(yaml_path: Path | str) -> OccupancyGrid:
     """Read a map_server YAML + image back into a grid (trinary, like map_server).
 
     Occupied cells get log-odds ``L_MAX``, free ones ``L_MIN``, the rest 0
     (unknown), so saving the result again gives the same image.
     """
-    yaml_path = Path(yaml_path)
-    meta = _read_yaml(yaml_path.read_text(encoding="utf-8"))
-    try:
-        image = Path(str(meta["image"]))
-        resolution = float(str(meta["resolution"]))
-        origin = meta["origin"]
-    except KeyError as e:
-        raise ValueError(f"{yaml_path}: missing key {e}") from None
-    if not isinstance(origin, list) or len(origin) < 2:
-        raise ValueError(f"{yaml_path}: origin must be [x, y, yaw]")
-    if len(origin) > 2 and float(origin[2]) != 0.0:
-        raise ValueError(f"{yaml_path}: rotated map origins are not supported")
-    negate = int(str(meta.get("negate", 0)))
-    occ_th = float(str(meta.get("occupied_thresh", OCCUPIED_THRESH)))
-    free_th = float(str(meta.get("free_thresh", FREE_THRESH)))
-    if not image.is_absolute():
-        image = yaml_path.parent / image
-    pix = _read_pgm(image).astype(np.float64)
-    p = pix / 255.0 if negate else (255.0 - pix) / 255.0
-    lo = np.zeros(pix.shape)
-    lo[p > occ_th] = L_MAX
-    lo[p < free_th] = L_MIN
-    return OccupancyGrid(resolution, (float(origin[0]), float(origin[1])), lo[::-1].copy())
+    m = read_map_server(yaml_path)
+    lo = np.zeros(m.p.shape)
+    lo[m.p > m.occupied_thresh] = L_MAX
+    lo[m.p < m.free_thresh] = L_MIN
+    return OccupancyGrid(m.resolution, m.origin, lo)
 
 
 # ---------------------------------------------------------------------- picture

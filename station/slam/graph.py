@@ -60,10 +60,6 @@ class GraphResult:
     closures: list[LoopClosure] = field(default_factory=list)
     candidates: int = 0  # loop-closure matches tried
 
-    @property
-    def accepted(self) -> list[LoopClosure]:
-        return [c for c in self.closures if c.accepted]
-
 
 def select_keyframes(poses: FloatArray, key_m: float, key_deg: float) -> list[int]:
     """Scan indices where the front end's pose has moved enough since the last keyframe."""

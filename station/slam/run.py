@@ -42,6 +42,7 @@ class SlamResult:
     keyframes: list[int] = field(default_factory=list)
     neff: list[float] = field(default_factory=list)
     resamples: int = 0
+    map_bytes: int = 0  # rbpf: the particles' map tiles, each shared tile counted once
 
     def summary(self) -> dict[str, object]:
         n = len(self.trajectory)
@@ -58,6 +59,7 @@ class SlamResult:
             },
             "neff": self.neff,
             "resamples": self.resamples,
+            "map_bytes": self.map_bytes,
             "seconds": self.seconds,
             "ms_per_scan": 1000 * self.seconds / max(n, 1),
             "scans_per_s": n / self.seconds if self.seconds > 0 else None,
@@ -106,7 +108,9 @@ def run_slam(
     particles: int = 30,
     seed: int = 0,
     progress: Progress | None = None,
+    front: tuple[Trajectory, list[bool], int] | None = None,
 ) -> SlamResult:
+    """SLAM over ``scans``; ``front`` is a front end's result already computed (the bench)."""
     if method not in METHODS:
         raise ValueError(f"unknown SLAM method {method!r} (one of {', '.join(METHODS)})")
     if len(scans) < 2:
@@ -114,11 +118,12 @@ def run_slam(
     t_ns = np.asarray(t_ns, dtype=np.int64)
     progress = progress or PROGRESS
     t0 = time.perf_counter()
-    front, flagged, searched = front_end(scans, t_ns, odometry)
-    fp = np.column_stack((front.x, front.y, front.theta))
-    mapped = deskew_along(scans, front)
+    front_traj, flagged, searched = front or front_end(scans, t_ns, odometry)
+    front = None
+    fp = np.column_stack((front_traj.x, front_traj.y, front_traj.theta))
+    mapped = deskew_along(scans, front_traj)
     points = [s.points() for s in mapped]
-    res = SlamResult(method, front, mapped, front, sum(flagged), searched, 0.0)
+    res = SlamResult(method, front_traj, mapped, front_traj, sum(flagged), searched, 0.0)
     if method == "graph":
         from station.slam.graph import graph_slam
 
@@ -142,6 +147,7 @@ def run_slam(
         poses = r.poses
         res.neff = [round(v, 2) for v in r.neff]
         res.resamples = r.resamples
+        res.map_bytes = r.map_bytes
         res.keyframes = r.updates
     res.trajectory = Trajectory(t_ns, poses[:, 0], poses[:, 1], np.unwrap(poses[:, 2]))
     res.scans = deskew_along(scans, res.trajectory)

@@ -70,6 +70,3 @@ class TileMap:
                 t[ay - ty * TILE : by - ty * TILE, ax - tx * TILE : bx - tx * TILE] = patch[
                     ay - y0 : by - y0, ax - x0 : bx - x0
                 ]
-
-    def nbytes(self) -> int:
-        return sum(t.nbytes for t in self.tiles.values())

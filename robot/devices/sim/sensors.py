@@ -17,6 +17,7 @@ from robot.clock import Clock
 from robot.config import SimImuConfig, SimLidarConfig
 from robot.devices.base import EncoderBatch, Health, ImuBatch, Scan
 from robot.devices.sim import world as W
+from shared.occupancy_map import raycast_occupied, read_map_server
 from shared.records import ENCODER_CHANNELS
 from shared.survey import Arena
 
@@ -152,6 +153,7 @@ class SimLidar:
         # walls as segments (x0, y0, x1, y1): the arena's rectangle
         w, h = arena.width, arena.height
         self._walls = np.array([[0, 0, w, 0], [w, 0, w, h], [w, h, 0, h], [0, h, 0, 0]], float)
+        self._map = read_map_server(cfg.world_map) if cfg.world_map else None
 
     def read(self) -> list[Scan]:
         now = self._clock.now_ns()
@@ -170,7 +172,13 @@ class SimLidar:
         return scans
 
     def _cast(self, poses: npt.NDArray[np.float64]) -> npt.NDArray[np.float64]:
-        c = self._cfg
+        if self._map is not None:
+            m = self._map
+            best = raycast_occupied(
+                m.occupied, m.origin, m.resolution, poses, self._angles, self._cfg.max_range
+            )
+            best[best <= 0] = np.inf
+            return self._noisy(best)
         ang = poses[:, 2] + self._angles
         dx, dy = np.cos(ang), np.sin(ang)
         ox, oy = poses[:, 0], poses[:, 1]
@@ -183,6 +191,10 @@ class SimLidar:
                 u = ((x0 - ox) * dy - (y0 - oy) * dx) / den  # position along the wall
             hit = (np.abs(den) > 1e-12) & (s > 0) & (u >= 0) & (u <= 1)
             best = np.where(hit & (s < best), s, best)
+        return self._noisy(best)
+
+    def _noisy(self, best: npt.NDArray[np.float64]) -> npt.NDArray[np.float64]:
+        c = self._cfg
         ranges = best + self._rng.normal(0.0, c.range_noise, len(best))
         lost = (
             ~np.isfinite(best)
