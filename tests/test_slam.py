@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import gzip
 import itertools
+import json
 import math
 from pathlib import Path
 
@@ -239,3 +240,38 @@ def test_simulated_lidar_sees_the_walls_of_a_map_made_floor(tmp_path: Path) -> N
     )
     assert r.returncode == 2 and "missing.yaml" in r.stderr
     assert len(r.stderr.strip().splitlines()) == 1
+
+
+def test_slam_command_writes_map_trajectory_summary_and_refuses_bad_input(tmp_path: Path) -> None:
+    from shared.trajectory import read_tum
+    from tests.conftest import station
+
+    with gzip.open(need(CARMEN / "seattle-corrected.log.gz"), "rt") as f:
+        lines = [ln for ln in f if ln.startswith("FLASER")][:30]
+    log = tmp_path / "short.log"
+    log.write_text("".join(lines))
+    out = tmp_path / "out"
+    p = station("slam", str(log), "--method", "rbpf", "--particles", "5", "-o", str(out))
+    assert p.returncode == 0, p.stderr
+    assert {f.name for f in out.iterdir()} == {
+        "map.pgm",
+        "map.yaml",
+        "map.png",
+        "trajectory.tum",
+        "summary.json",
+    }
+    assert len(read_tum(out / "trajectory.tum")) == 30
+    s = json.loads((out / "summary.json").read_text())
+    assert s["method"] == "rbpf" and len(s["neff"]) >= 1 and s["scans"] == 30
+    assert (out / "map.pgm").read_bytes().startswith(b"P5")
+    before = (out / "map.pgm").read_bytes()
+    bad = tmp_path / "bad.log"
+    bad.write_text(lines[0] + "FLASER 180 1 2 3\n")
+    for args in (
+        ["slam", str(bad)],
+        ["slam", str(log), "--odometry", "bogus"],
+    ):
+        p = station(*args, "-o", str(out))
+        assert p.returncode == 2, p.stderr
+        assert len(p.stderr.strip().splitlines()) == 1 and "Traceback" not in p.stderr
+    assert (out / "map.pgm").read_bytes() == before  # the good results still stand

@@ -87,6 +87,17 @@ def front_end(
     return lo.trajectory, lo.flagged, lo.searched
 
 
+def _held(traj: Trajectory, t_ns: np.ndarray) -> Trajectory:
+    """``traj`` at ``t_ns``, held at its first and last pose outside its span."""
+    p = poses_at(traj, t_ns)
+    ok = np.flatnonzero(np.isfinite(p).all(axis=1))
+    if len(ok) == 0:
+        raise ValueError("the odometry does not overlap the scans in time")
+    idx = np.clip(np.searchsorted(ok, np.arange(len(p))), 0, len(ok) - 1)
+    p = p[ok[idx]]
+    return Trajectory(t_ns, p[:, 0], p[:, 1], p[:, 2])
+
+
 def _per_scan(front: FloatArray, keys: list[int], opt: FloatArray) -> FloatArray:
     """Every scan's pose: its keyframe's optimised pose, then the front end's step from it."""
     out = np.empty_like(front)
@@ -118,6 +129,10 @@ def run_slam(
     t_ns = np.asarray(t_ns, dtype=np.int64)
     progress = progress or PROGRESS
     t0 = time.perf_counter()
+    if method == "rbpf" and odometry is not None and front is None:
+        # as GMapping in the paper: the filter's own scan matching on the odometry given,
+        # no ICP front end in between (that is the LiDAR-only input, odometry none)
+        front = (_held(odometry, t_ns), [False] * (len(scans) - 1), 0)
     front_traj, flagged, searched = front or front_end(scans, t_ns, odometry)
     front = None
     fp = np.column_stack((front_traj.x, front_traj.y, front_traj.theta))
