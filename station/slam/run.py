@@ -71,15 +71,18 @@ def front_end(
 ) -> tuple[Trajectory, list[bool], int]:
     """The robust ICP chain; guesses from ``odometry`` when given."""
     guess = None
-    if odometry is not None:
-        od = poses_at(odometry, np.asarray(t_ns))
-        od = np.where(np.isfinite(od), od, 0.0)
-        lookup = {int(t): tuple(float(v) for v in p) for t, p in zip(t_ns, od, strict=True)}
-        stamps = np.asarray(t_ns, dtype=np.int64)
+    raw = np.array([s.t_ns for s in scans], dtype=np.int64)
+    # the matcher asks for the odometry at the scans' own stamps: where they repeat (a
+    # log with 10 s stamps) they cannot say which scan is meant, and the guess is dropped
+    if odometry is not None and np.all(np.diff(raw) > 0):
+        od = _held(odometry, np.asarray(t_ns, dtype=np.int64))
+        at = {
+            int(r): (float(x), float(y), float(th))
+            for r, x, y, th in zip(raw, od.x, od.y, od.theta, strict=True)
+        }
 
         def guess(t: int) -> Pose:
-            k = min(int(np.searchsorted(stamps, t)), len(stamps) - 1)
-            return lookup[int(stamps[k])]  # type: ignore[return-value]
+            return at[int(t)]
 
     # scan to scan: on the keyframed logs a local map smears a wrong match over the next
     # ten (measured on Orebro: 3 % of pairs off by > 20 cm scan to scan, 25 % to the map)
