@@ -18,7 +18,7 @@ from station.lidar.grid import OccupancyGrid, load_map_server, save_map_server
 from station.lidar.odometry import icp_odometry, relative
 from station.lidar.scans import Scan2D
 from station.slam.graph import LoopClosure, graph_slam
-from station.slam.run import front_end, run_slam
+from station.slam.run import run_slam
 
 CARMEN = Path(__file__).resolve().parents[2] / "shared" / "data" / "carmen"
 OREBRO = CARMEN / "orebro-corrected.log.gz"
@@ -174,15 +174,14 @@ def test_loop_in_a_map_made_world_is_closed_and_a_false_closure_has_no_effect(
     assert acc
     assert err < 0.05
     # a false closure planted: "the last keyframe is where the 40th was" (metres away)
-    front, flagged, _ = front_end(scans, t, odo)
-    fp = np.column_stack((front.x, front.y, front.theta))
+    fp = np.column_stack((res.front.x, res.front.y, res.front.theta))
     pts = [s.points() for s in scans]
-    clean = graph_slam(pts, fp, flagged)
-    n = len(clean.keyframes) - 1
+    assert res.key_poses is not None
+    n = len(res.keyframes) - 1
     false = LoopClosure(40, n, (0.3, -0.2, 0.5), 1.0, 1.0, planted=True)
-    bent = graph_slam(pts, fp, flagged, planted=[false])
+    bent = graph_slam(pts, fp, res.front_flags, planted=[false])
     assert not false.accepted  # rejected after optimisation
-    moved = np.hypot(*(bent.poses[:, :2] - clean.poses[:, :2]).T)
+    moved = np.hypot(*(bent.poses[:, :2] - res.key_poses[:, :2]).T)
     assert moved.max() < 0.02
 
 

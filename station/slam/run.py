@@ -40,6 +40,8 @@ class SlamResult:
     seconds: float
     closures: list[dict[str, object]] = field(default_factory=list)
     keyframes: list[int] = field(default_factory=list)
+    key_poses: FloatArray | None = None  # graph: the optimised keyframe poses
+    front_flags: list[bool] = field(default_factory=list)  # per match: its fit check failed
     neff: list[float] = field(default_factory=list)
     resamples: int = 0
     map_bytes: int = 0  # rbpf: the particles' map tiles, each shared tile counted once
@@ -142,12 +144,14 @@ def run_slam(
     mapped = deskew_along(scans, front_traj)
     points = [s.points() for s in mapped]
     res = SlamResult(method, front_traj, mapped, front_traj, sum(flagged), searched, 0.0)
+    res.front_flags = flagged
     if method == "graph":
         from station.slam.graph import graph_slam
 
         g = graph_slam(points, fp, flagged, progress=progress)
         poses = _per_scan(fp, g.keyframes, g.poses)
         res.keyframes = g.keyframes
+        res.key_poses = g.poses
         res.closures = [
             {
                 "i": g.keyframes[c.i],
