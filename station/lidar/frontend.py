@@ -4,21 +4,23 @@ ICP converges to the nearest minimum, and on logs with large motion between
 scans and no odometry guess (the keyframed public logs: 0.5-1 m and 20-30
 degrees between scans) that is often a wrong one, with a good-looking inlier
 share: the wide gate pairs almost every point with *something*. What a wrong
-minimum cannot fake is the share of points lying on the reference's walls
-(within ``FIT_DIST``), compared with the share the reference could have seen
-at all (its overlap: a point inside the reference scan's field of view and
-not behind its walls). At the right pose indoors that ratio is 0.6-1; at a
-wrong minimum 0.1-0.3.
+minimum cannot easily fake is the share of points lying on the reference's
+walls (within ``FIT_DIST`` of a wall line), compared with the share the
+reference could have seen at all (its overlap: a point inside the reference
+scan's field of view and not behind its walls). Measured on Orebro (1-3 m
+between scans): 0.7-0.97 at the right pose, mostly 0.3-0.8 at wrong minima;
+a corridor's wrong step along it fits as well as the right one, which only
+a guess can tell apart.
 
 :func:`robust_match` tries the cheap start first (the caller's guess:
 constant velocity or odometry) and stops when its fit passes, so dense logs
 keep their speed. Otherwise it tries zero motion, then ICP from several
-headings around both (``icp_search``), then a correlative search on a coarse
+headings around both, then a correlative search on a coarse
 grid (every heading in 4-degree steps, translations within ``SEARCH_M``,
 scored by the points landing on the reference's blurred walls, as in
 real-time correlative scan matching) whose best few poses are refined by
-ICP. The best fit wins; a match whose best fit still fails is flagged
-(``ok`` is False), not trusted.
+ICP. The most points on walls wins (ties to the earlier start); a match
+whose best fit still fails is flagged (``ok`` is False), not trusted.
 """
 
 from __future__ import annotations
