@@ -677,6 +677,7 @@ _LAZY_HELP = {
     "import": "read external data sets (CARMEN LiDAR logs, ROS bags)",
     "map": "occupancy-grid map from LiDAR scans and poses (map_server PGM + YAML, PNG)",
     "bridge": "a Foxglove WebSocket server: the robot's telemetry live, Teleop drives it",
+    "slam": "SLAM from LiDAR scans: pose-graph with loop closures, or a particle filter",
     "console": "the operator's console in a browser: map, camera, LiDAR, drive, sessions",
 }
 
@@ -979,6 +980,7 @@ def build_parser(only: str | None = None) -> argparse.ArgumentParser:
 
     add_export_parser(sub)
     sub.lazy("console", "station.console.command", "add_parser")
+    sub.lazy("slam", "station.slam.command", "add_slam_parser")
     return p
 
 
