@@ -131,7 +131,7 @@ METHODS: dict[str, Method[Any]] = {
         ),
         Method(
             "slam-rbpf",
-            "Rao-Blackwellized particle filter SLAM as GMapping (seed 002): scan-matched "
+            "Rao-Blackwellized particle filter SLAM as GMapping (the third paper's): scan-matched "
             "proposal, likelihood weights, adaptive resampling",
             SlamParams,
             slam_rbpf,
