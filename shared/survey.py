@@ -56,6 +56,10 @@ class FloorMarker:
     id: int
     size: float
     corners: npt.NDArray[np.float64]  # 4 x 2, floor metres
+    #: a marker on a box or a wall: its surface's height above the floor (m), and how well
+    #: it is known; markers off the floor give the camera depth the floor alone cannot
+    height: float = 0.0
+    height_tolerance: float = 0.0
 
     @property
     def center(self) -> npt.NDArray[np.float64]:
@@ -69,6 +73,8 @@ class RobotMarker:
     height: float  # of the marker's surface above the floor, m
     offset: tuple[float, float]  # marker centre in the robot frame, m
     rotation: float  # marker x axis relative to the robot x axis, rad
+    #: how well the printed edge length is known, m (default: a printer's 0.2 % scale error)
+    size_tolerance: float = 0.0
 
     def corners_in_robot(self) -> npt.NDArray[np.float64]:
         return square_corners(self.offset, self.size, self.rotation)
@@ -82,11 +88,26 @@ class Arena:
 
 
 @dataclass(frozen=True)
+class CameraHeight:
+    """The camera's height above the floor as a person measured it (tape measure)."""
+
+    height: float  # m, of the lens's centre
+    tolerance: float  # m, one sigma
+
+
+#: A printer's scale error (one sigma), the default tolerance of a printed marker's size.
+PRINT_SCALE_TOLERANCE = 0.002
+#: A tape measure's accuracy over a camera's height (one sigma), m.
+DEFAULT_HEIGHT_TOLERANCE = 0.01
+
+
+@dataclass(frozen=True)
 class Survey:
     dictionary: str
     arena: Arena
     floor_markers: tuple[FloorMarker, ...]
     robot_marker: RobotMarker
+    camera: CameraHeight | None = None
     source: str = ""
     raw: dict[str, Any] = field(default_factory=dict, compare=False, repr=False)
 
@@ -125,7 +146,7 @@ def _check_keys(where: str, table: dict[str, Any], allowed: set[str]) -> None:
 
 
 def parse_survey(data: dict[str, Any], source: str) -> Survey:
-    _check_keys(source, data, {"dictionary", "arena", "floor_markers", "robot_marker"})
+    _check_keys(source, data, {"dictionary", "arena", "floor_markers", "robot_marker", "camera"})
     dictionary = data.get("dictionary", "DICT_4X4_50")
     if dictionary not in ARUCO_DICTIONARIES:
         raise SurveyError(
@@ -147,7 +168,11 @@ def parse_survey(data: dict[str, Any], source: str) -> Survey:
         where = f"{source}: floor_markers[{i}]"
         if not isinstance(m, dict):
             raise SurveyError(f"{where}: expected a table")
-        _check_keys(where, m, {"id", "size", "center", "rotation_deg", "corners"})
+        _check_keys(
+            where,
+            m,
+            {"id", "size", "center", "rotation_deg", "corners", "height", "height_tolerance"},
+        )
         if not isinstance(m.get("id"), int) or isinstance(m.get("id"), bool):
             raise SurveyError(f"{where}.id: expected an integer marker id")
         size = _num(where, m, "size", positive=True)
@@ -162,26 +187,52 @@ def parse_survey(data: dict[str, Any], source: str) -> Survey:
             corners = square_corners(center, size, rot)
         else:
             raise SurveyError(f"{where}: give either 'center' (and 'rotation_deg') or 'corners'")
-        markers.append(FloorMarker(id=int(m["id"]), size=size, corners=corners))
+        z = _num(where, m, "height") if "height" in m else 0.0
+        z_tol = _num(where, m, "height_tolerance") if "height_tolerance" in m else 0.002
+        markers.append(
+            FloorMarker(
+                id=int(m["id"]), size=size, corners=corners, height=z, height_tolerance=z_tol
+            )
+        )
     rm = data.get("robot_marker")
     if not isinstance(rm, dict):
         raise SurveyError(f"{source}: missing table [robot_marker]")
     where = f"{source}: robot_marker"
-    _check_keys(where, rm, {"id", "size", "height", "offset", "rotation_deg"})
+    _check_keys(where, rm, {"id", "size", "height", "offset", "rotation_deg", "size_tolerance"})
     if not isinstance(rm.get("id"), int) or isinstance(rm.get("id"), bool):
         raise SurveyError(f"{where}.id: expected an integer marker id")
+    rsize = _num(where, rm, "size", positive=True)
     robot = RobotMarker(
         id=int(rm["id"]),
-        size=_num(where, rm, "size", positive=True),
+        size=rsize,
         height=_num(where, rm, "height"),
         offset=_pair(f"{where}.offset", rm.get("offset", [0.0, 0.0])),
         rotation=math.radians(float(rm.get("rotation_deg", 0.0))),
+        size_tolerance=(
+            _num(where, rm, "size_tolerance", positive=True)
+            if "size_tolerance" in rm
+            else PRINT_SCALE_TOLERANCE * rsize
+        ),
     )
+    camera = None
+    if "camera" in data:
+        ct = data["camera"]
+        where = f"{source}: camera"
+        if not isinstance(ct, dict):
+            raise SurveyError(f"{where}: expected a table")
+        _check_keys(where, ct, {"height", "height_tolerance"})
+        camera = CameraHeight(
+            _num(where, ct, "height", positive=True),
+            _num(where, ct, "height_tolerance", positive=True)
+            if "height_tolerance" in ct
+            else DEFAULT_HEIGHT_TOLERANCE,
+        )
     return Survey(
         dictionary=dictionary,
         arena=arena,
         floor_markers=tuple(markers),
         robot_marker=robot,
+        camera=camera,
         source=source,
         raw=data,
     )

@@ -8,17 +8,19 @@ marker the robot hides in some frames is seen in the others.
 from __future__ import annotations
 
 from collections.abc import Iterable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 import numpy.typing as npt
 
+from shared.groundtruth.camera_fit import CameraFit, fit_camera
 from shared.groundtruth.detect import detect_markers, make_detector
 from shared.groundtruth.mapping import (
     CrossValidation,
     FloorMapping,
     Groups,
     Intrinsics,
+    cross_validate,
     find_bad_markers,
     fit_mapping,
 )
@@ -34,6 +36,8 @@ class FloorObservations:
     corners: dict[int, F64]
     frames: int
     image_size: tuple[int, int]
+    #: markers the survey does not list: id -> frames it was seen in (a wrong robot id shows)
+    other_ids: dict[int, int] = field(default_factory=dict)
 
     def median(self) -> dict[int, F64]:
         return {i: np.median(c, axis=0) for i, c in self.corners.items()}
@@ -43,6 +47,7 @@ def observe_floor(frames: Iterable[npt.NDArray[np.uint8]], survey: Survey) -> Fl
     detector = make_detector(survey.dictionary)
     floor_ids = {m.id for m in survey.floor_markers}
     seen: dict[int, list[F64]] = {}
+    other: dict[int, int] = {}
     n = 0
     size = (0, 0)
     for gray in frames:
@@ -51,7 +56,9 @@ def observe_floor(frames: Iterable[npt.NDArray[np.uint8]], survey: Survey) -> Fl
         for i, c in detect_markers(gray, detector).items():
             if i in floor_ids:
                 seen.setdefault(i, []).append(c)
-    return FloorObservations({i: np.stack(v) for i, v in seen.items()}, n, size)
+            elif i != survey.robot_marker.id:
+                other[i] = other.get(i, 0) + 1
+    return FloorObservations({i: np.stack(v) for i, v in seen.items()}, n, size, other)
 
 
 @dataclass(frozen=True)
@@ -62,6 +69,9 @@ class Calibration:
     flagged: list[int]  # markers left out because their held-out residual was too large
     unseen: list[int]  # surveyed markers never detected
     observations: FloorObservations
+    camera_fit: CameraFit
+    #: 2 sigma of the robot's height correction at the farthest floor marker from the nadir, m
+    possible_error_m: float
 
     @property
     def used(self) -> list[int]:
@@ -73,19 +83,51 @@ class CalibrationError(ValueError):
 
 
 def calibrate(
-    obs: FloorObservations, survey: Survey, intrinsics: Intrinsics | None = None
+    obs: FloorObservations,
+    survey: Survey,
+    intrinsics: Intrinsics | None = None,
+    robot_px: F64 | None = None,
 ) -> Calibration:
+    """The floor map, with the camera fitted to everything known (``camera_fit``).
+
+    ``robot_px`` (n, 4, 2): the robot marker's corners in n frames, which pin
+    the camera's height when its intrinsics are estimated. Markers at a height
+    (on a box, a wall) help the camera fit but are not on the floor, so the
+    floor map's spline leaves them out.
+    """
     med = obs.median()
     groups: Groups = {}
+    raised: Groups = {}
+    heights: dict[int, float] = {}
     for m in survey.floor_markers:
         if m.id in med:
-            groups[m.id] = (med[m.id], m.corners)
+            (raised if m.height else groups)[m.id] = (med[m.id], m.corners)
+            heights[m.id] = m.height
+    floor_ids = [m.id for m in survey.floor_markers if not m.height]
     unseen = sorted(m.id for m in survey.floor_markers if m.id not in med)
     if len(groups) < 5:
         raise CalibrationError(
-            f"only {len(groups)} of {len(survey.floor_markers)} floor markers were seen in "
+            f"only {len(groups)} of {len(floor_ids)} floor markers were seen in "
             f"{obs.frames} frames; at least 5 are needed (unseen: {unseen})"
         )
     flagged, cv, intr = find_bad_markers(groups, intrinsics, obs.image_size)
+    used = {**{i: g for i, g in groups.items() if i not in flagged}, **raised}
+    ids = sorted(used)
+    img = np.concatenate([used[i][0] for i in ids])
+    obj = np.concatenate([np.c_[used[i][1], np.full(4, heights[i])] for i in ids])
+    fit = fit_camera(
+        obj,
+        img,
+        np.zeros((0, 4, 2)) if robot_px is None else robot_px,
+        survey,
+        intr,
+        fixed=intrinsics is not None,
+        use_markers_at_height=bool(raised),
+    )
+    if intrinsics is None:
+        intr = fit.intrinsics
+        cv = cross_validate({i: g for i, g in groups.items() if i not in flagged}, intr)
     mapping = fit_mapping(groups, sorted(cv.held_out), intr, cv.smoothing)
-    return Calibration(mapping, cv, intr, flagged, unseen, obs)
+    reach = float(np.max(np.linalg.norm(mapping.model_points - mapping.camera_xy, axis=1)))
+    worst = 2.0 * float(fit.parallax_sigma(np.array([reach]), survey.robot_marker.height)[0])
+    return Calibration(mapping, cv, intr, flagged, unseen, obs, fit, worst)

@@ -11,7 +11,8 @@ from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TimeRemainingColumn
 
 from shared.groundtruth.mapping import Intrinsics
-from shared.survey import load_survey
+from shared.survey import Survey, load_survey
+from shared.survey_check import check_survey
 from station.groundtruth import outputs
 from station.groundtruth.pipeline import GroundTruth, Options, run_random_access, run_video
 from station.groundtruth.sources import ImageFolderFrames, SessionFrames, SourceError, VideoFrames
@@ -25,6 +26,21 @@ def load_intrinsics(path: Path | None) -> Intrinsics | None:
 
     cam = load_camera(path)
     return Intrinsics(cam.K, cam.dist, cam.width, cam.height, f"calibrated: {path}")
+
+
+def _check_survey(survey: Survey, force: bool) -> list[str]:
+    """The checks of `station survey check`: errors stop the run unless ``force``."""
+    errors = [p for p in check_survey(survey) if p.severity == "error"]
+    if not errors:
+        return []
+    first = f"{errors[0].where}: {errors[0].message}"
+    more = f" (and {len(errors) - 1} more)" if len(errors) > 1 else ""
+    if not force:
+        raise SourceError(
+            f"{survey.source}: {first}{more}; fix the survey (`station survey check "
+            f"{survey.source}` lists every problem) or pass --force"
+        )
+    return [f"--force: running on a survey with errors: {survey.source}: {first}{more}"]
 
 
 def _progress(console: Console) -> Progress:
@@ -51,6 +67,11 @@ def add_parser(sub: Any) -> None:
     g.add_argument("--max-gap", type=float, default=0.5, help="longest gap filled, s")
     g.add_argument("--workers", type=int, default=2, help="processes for the per-frame work")
     g.add_argument("--json", action="store_true", help="print the calibration report as JSON")
+    g.add_argument(
+        "--force",
+        action="store_true",
+        help="run even on a survey that `station survey check` rejects (with a warning)",
+    )
     g.set_defaults(func=cmd_groundtruth)
 
 
@@ -69,7 +90,7 @@ def cmd_groundtruth(args: argparse.Namespace) -> int:
         src: Any = (
             ImageFolderFrames(args.video, args.timestamps, args.fps)
             if args.video.is_dir()
-            else VideoFrames(args.video, args.timestamps)
+            else VideoFrames(args.video, args.timestamps, args.fps)
         )
         csv_path = args.out
         stem = csv_path.with_suffix("")
@@ -93,6 +114,7 @@ def cmd_groundtruth(args: argparse.Namespace) -> int:
             out / "calibration.json",
             out / "calibration.png",
         )
+    survey_warnings = _check_survey(survey, args.force)
     paths[0].parent.mkdir(parents=True, exist_ok=True)
     with _progress(console) as bar:
         task = bar.add_task("ground truth", total=len(src.times_ns))
@@ -104,6 +126,7 @@ def cmd_groundtruth(args: argparse.Namespace) -> int:
             gt = run_video(src, survey, intrinsics, opts, advance)
         else:
             gt = run_random_access(src, survey, intrinsics, opts, advance)
+    gt.warnings[:0] = survey_warnings
     outputs.write_csv(gt, paths[0], record_seq)
     tr = gt.track
     outputs.write_tum(tr.t_ns, tr.x, tr.y, tr.theta, paths[1])
@@ -125,6 +148,12 @@ def cmd_groundtruth(args: argparse.Namespace) -> int:
         f"{len(c0['held_out_residual_mm'])} floor markers; camera at x {c0['camera']['x']:.3f}, "
         f"y {c0['camera']['y']:.3f}, height {c0['camera']['height']:.3f} m "
         f"({c0['camera']['intrinsics']})",
+        highlight=False,
+    )
+    fit = c0["camera_fit"]
+    console.print(
+        f"camera: {fit['mode']}; height {fit['height_m']:.3f} ± {fit['height_sigma_m']:.3f} m; "
+        f"height correction within {fit['possible_error_mm']:.1f} mm (2 sigma) at the edge",
         highlight=False,
     )
     for w in gt.warnings:

@@ -12,6 +12,7 @@ from typing import Any
 import numpy as np
 
 from shared.atomic import write_atomic
+from shared.groundtruth.calibration import Calibration
 from shared.survey import Survey
 from station.groundtruth.pipeline import GroundTruth
 
@@ -61,6 +62,25 @@ def write_tum(t_ns: np.ndarray, x: np.ndarray, y: np.ndarray, theta: np.ndarray,
     return len(lines)
 
 
+def camera_fit_report(cal: Calibration) -> dict[str, Any]:
+    """Which information pinned the camera, and how well: for the report and results.json."""
+    fit = cal.camera_fit
+    return {
+        "mode": fit.mode,
+        "calibrated": not cal.intrinsics.source.startswith("estimated"),
+        "height_m": round(fit.height, 4),
+        "height_sigma_m": round(fit.height_sigma, 4),
+        "nadir_sigma_m": round(fit.center_xy_sigma, 4),
+        "focal_px": round(float(fit.intrinsics.K[0, 0]), 1),
+        "focal_sigma_px": round(fit.focal_sigma, 1),
+        "robot_marker_frames": fit.robot_frames,
+        "robot_marker_size_fitted_m": round(fit.robot_size, 5),
+        "residual_rms_px": {k: round(v, 3) for k, v in fit.rms_px.items()},
+        # 2 sigma of the height correction at the farthest floor marker from the nadir
+        "possible_error_mm": round(cal.possible_error_m * 1e3, 2),
+    }
+
+
 def calibration_report(gt: GroundTruth, survey: Survey) -> dict[str, Any]:
     segs = []
     for s in gt.segments:
@@ -83,6 +103,7 @@ def calibration_report(gt: GroundTruth, survey: Survey) -> dict[str, Any]:
                     "intrinsics": c.intrinsics.source,
                     "focal_px": round(float(c.intrinsics.K[0, 0]), 2),
                 },
+                "camera_fit": camera_fit_report(c),
                 "calibration_frames": c.observations.frames,
             }
         )

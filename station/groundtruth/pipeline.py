@@ -25,6 +25,7 @@ from shared.groundtruth.detect import detect_markers, make_detector
 from shared.groundtruth.mapping import Intrinsics
 from shared.groundtruth.pose import PoseEstimator
 from shared.survey import Survey
+from station.groundtruth.detection import Detection, FrameDetector
 from station.groundtruth.sources import (
     RandomAccessFrames,
     SourceSpec,
@@ -34,7 +35,12 @@ from station.groundtruth.sources import (
 from station.groundtruth.track import Track, TrackOptions, track
 
 U8 = npt.NDArray[np.uint8]
-Measurement = tuple[float, float, float, float] | None
+#: Frames of a segment whose robot-marker corners go into the camera fit (spread evenly).
+ROBOT_CALIBRATION_FRAMES = 300
+#: Below this share of frames with the robot marker, the run says which markers it saw.
+LOW_DETECTION = 0.5
+#: A possible height-correction error above this makes the estimated-camera note a warning.
+POSSIBLE_ERROR_WARN_M = 0.002
 Progress = Callable[[int], None]  # called with the number of frames just done
 
 
@@ -83,29 +89,20 @@ def _floor_shift(
 
 # -- worker side ----------------------------------------------------------------------------
 
-_worker: tuple[RandomAccessFrames, dict[int, PoseEstimator]] | None = None
+_worker: tuple[RandomAccessFrames, FrameDetector] | None = None
 
 
-def _init_worker(spec: SourceSpec, survey: Survey, calibrations: dict[int, Calibration]) -> None:
+def _init_worker(spec: SourceSpec, survey: Survey, stride: int) -> None:
     global _worker
     cv2.setNumThreads(1)  # one process per core already
-    _worker = (
-        open_source(spec),
-        {k: PoseEstimator(c.mapping, survey) for k, c in calibrations.items()},
-    )
+    _worker = (open_source(spec), FrameDetector(survey, stride))
 
 
-def _measure_block(seg: int, start: int, stop: int) -> list[Measurement]:
+def _measure_block(start: int, stop: int) -> list[Detection]:
     assert _worker is not None
-    source, estimators = _worker
-    est = estimators[seg]
-    est.tracker.last = None
-    out: list[Measurement] = []
-    for i in range(start, stop):
-        gray = source.gray(i)
-        m = est.estimate(gray) if gray is not None else None
-        out.append(None if m is None else (m.x, m.y, m.theta, m.rms_m))
-    return out
+    source, det = _worker
+    det.tracker.last = None
+    return [det.detect(i, source.gray(i)) for i in range(start, stop)]
 
 
 def _blocks(start: int, stop: int, parts: int) -> list[tuple[int, int]]:
@@ -118,22 +115,81 @@ def _blocks(start: int, stop: int, parts: int) -> list[tuple[int, int]]:
 
 def _track(
     times: npt.NDArray[np.int64],
-    meas: list[Measurement],
-    cals: list[Calibration],
+    dets: list[Detection],
+    segments: list[Segment],
     survey: Survey,
     opts: Options,
 ) -> Track:
-    sigma = max(c.cv.rmse for c in cals)
+    """Poses from the detected corners, each segment through its own calibration."""
+    meas: list[tuple[float, float, float, float] | None] = [None] * len(dets)
+    extra = np.zeros(len(dets))
+    h = survey.robot_marker.height
+    for seg in segments:
+        cal = seg.calibration
+        est = PoseEstimator(cal.mapping, survey)
+        nadir = cal.mapping.camera_xy
+        for i in range(seg.start, seg.stop):
+            c = dets[i].corners
+            if c is None:
+                continue
+            m = est.from_corners(c)
+            meas[i] = (m.x, m.y, m.theta, m.rms_m)
+            r = float(np.hypot(m.x - nadir[0], m.y - nadir[1]))
+            extra[i] = float(cal.camera_fit.parallax_sigma(np.array([r]), h)[0])
+    sigma = max(s.calibration.cv.rmse for s in segments)
     half_diag = survey.robot_marker.size / math.sqrt(2.0)
     return track(
-        times, meas, sigma_corner_m=sigma, marker_half_diagonal_m=half_diag, opts=opts.track
+        times,
+        meas,
+        sigma_corner_m=sigma,
+        marker_half_diagonal_m=half_diag,
+        opts=opts.track,
+        sigma_extra=extra,
     )
 
 
+def _robot_px(dets: list[Detection], start: int, stop: int) -> npt.NDArray[np.float64]:
+    got = [d.calibration_corners for d in dets[start:stop] if d.calibration_corners is not None]
+    return np.stack(got) if got else np.zeros((0, 4, 2))
+
+
 def _calibrate_range(
-    frames: Iterable[U8], survey: Survey, intrinsics: Intrinsics | None
+    frames: Iterable[U8],
+    survey: Survey,
+    intrinsics: Intrinsics | None,
+    robot_px: npt.NDArray[np.float64] | None = None,
 ) -> Calibration:
-    return calibrate(observe_floor(frames, survey), survey, intrinsics)
+    return calibrate(observe_floor(frames, survey), survey, intrinsics, robot_px)
+
+
+def _detect_all(
+    source: RandomAccessFrames, survey: Survey, opts: Options, progress: Progress | None
+) -> list[Detection]:
+    """The robot marker's corners in every frame, on all cores."""
+    n = len(source.times_ns)
+    stride = max(1, n // ROBOT_CALIBRATION_FRAMES)
+    jobs = _blocks(0, n, max(1, opts.workers) * 4)
+    results: dict[int, list[Detection]] = {}
+    if opts.workers <= 1:
+        _init_worker(source.spec(), survey, stride)
+        for a, b in jobs:
+            results[a] = _measure_block(a, b)
+            if progress:
+                progress(b - a)
+    else:
+        # spawn, not fork: OpenCV's thread pool in this process does not survive a fork
+        with ProcessPoolExecutor(
+            opts.workers,
+            mp_context=multiprocessing.get_context("spawn"),
+            initializer=_init_worker,
+            initargs=(source.spec(), survey, stride),
+        ) as pool:
+            futures = {pool.submit(_measure_block, a, b): (a, b) for a, b in jobs}
+            for fut, (a, b) in futures.items():
+                results[a] = fut.result()
+                if progress:
+                    progress(b - a)
+    return [d for a, _b in jobs for d in results[a]]
 
 
 def run_random_access(
@@ -148,10 +204,13 @@ def run_random_access(
         raise ValueError(f"{source.name}: no camera frames")
     warnings: list[str] = []
     times = source.times_ns
+    dets = _detect_all(source, survey, opts, progress)
+    floor_frames = _even(range(n), opts.calibration_frames)
     cal = _calibrate_range(
-        (g for i in _even(range(n), opts.calibration_frames) if (g := source.gray(i)) is not None),
+        (g for i in floor_frames if (g := source.gray(i)) is not None),
         survey,
         intrinsics,
+        _robot_px(dets, 0, n),
     )
     # bumped camera: the floor markers moved in the image
     detector = make_detector(survey.dictionary)
@@ -196,6 +255,7 @@ def run_random_access(
                 ),
                 survey,
                 intrinsics,
+                _robot_px(dets, start, stop),
             )
             segments.append(Segment(start, stop, c))
         except ValueError as e:
@@ -209,40 +269,11 @@ def run_random_access(
             f"camera moved at frame {bump['frame']} (t = {bump['t_s']:.1f} s, "
             f"floor markers shifted {bump['shift_px']:.1f} px): recalibrated from there"
         )
-    cals = {k: s.calibration for k, s in enumerate(segments)}
-    jobs = [
-        (k, a, b)
-        for k, s in enumerate(segments)
-        for a, b in _blocks(s.start, s.stop, max(1, opts.workers) * 4)
-    ]
-    results: dict[tuple[int, int], list[Measurement]] = {}
-    if opts.workers <= 1:
-        _init_worker(source.spec(), survey, cals)
-        for k, a, b in jobs:
-            results[(k, a)] = _measure_block(k, a, b)
-            if progress:
-                progress(b - a)
-    else:
-        # spawn, not fork: OpenCV's thread pool in this process does not survive a fork
-        with ProcessPoolExecutor(
-            opts.workers,
-            mp_context=multiprocessing.get_context("spawn"),
-            initializer=_init_worker,
-            initargs=(source.spec(), survey, cals),
-        ) as pool:
-            futures = {pool.submit(_measure_block, k, a, b): (k, a, b) for k, a, b in jobs}
-            for fut, (k, a, b) in futures.items():
-                results[(k, a)] = fut.result()
-                if progress:
-                    progress(b - a)
-    meas: list[Measurement] = []
-    for k, a, _b in jobs:
-        meas.extend(results[(k, a)])
     return GroundTruth(
-        _track(times, meas, list(cals.values()), survey, opts),
+        _track(times, dets, segments, survey, opts),
         segments,
         bumps,
-        warnings + _view_warnings(cal),
+        warnings + _view_warnings(cal) + _frame_warnings(source, dets, survey, cal),
         n,
     )
 
@@ -254,25 +285,83 @@ def run_video(
     opts: Options = Options(),
     progress: Progress | None = None,
 ) -> GroundTruth:
-    """A video file: one pass to calibrate, one pass to measure (in this process)."""
+    """A video file: one pass (in this process) finds the robot and samples the floor."""
     n = len(source.times_ns)
     sample = set(_even(range(n), opts.calibration_frames))
-    cal = _calibrate_range((g for _i, g in source.frames(sample)), survey, intrinsics)
-    est = PoseEstimator(cal.mapping, survey)
-    meas: list[Measurement] = []
-    for _i, gray in source.frames():
-        m = est.estimate(gray)
-        meas.append(None if m is None else (m.x, m.y, m.theta, m.rms_m))
+    det = FrameDetector(survey, max(1, n // ROBOT_CALIBRATION_FRAMES))
+    floor: list[U8] = []
+    dets: list[Detection] = []
+    for i, gray in source.frames():
+        dets.append(det.detect(i, gray))
+        if i in sample:
+            floor.append(gray)
         if progress:
             progress(1)
-    meas.extend([None] * (n - len(meas)))
+    dets.extend([Detection("undecodable", None, None)] * (n - len(dets)))
+    cal = _calibrate_range(floor, survey, intrinsics, _robot_px(dets, 0, n))
+    seg = [Segment(0, n, cal)]
     return GroundTruth(
-        _track(source.times_ns, meas, [cal], survey, opts),
-        [Segment(0, n, cal)],
+        _track(source.times_ns, dets, seg, survey, opts),
+        seg,
         [],
-        _view_warnings(cal),
+        source.warnings + _view_warnings(cal) + _frame_warnings(source, dets, survey, cal),
         n,
     )
+
+
+class RobotMarkerNotFound(ValueError):
+    """Not once: the survey's robot marker id (or dictionary) is wrong, or the robot was away."""
+
+
+def _names(source: RandomAccessFrames | VideoFrames, idx: list[int], limit: int = 5) -> str:
+    shown = ", ".join(source.frame_name(i) for i in idx[:limit])
+    return shown + (f" and {len(idx) - limit} more" if len(idx) > limit else "")
+
+
+def robot_marker_report(dets: list[Detection], survey: Survey, cal: Calibration) -> str | None:
+    """When the robot marker was rarely found: which ids were seen instead, and how often."""
+    found = sum(d.corners is not None for d in dets)
+    if found >= LOW_DETECTION * max(1, len(dets)):
+        return None
+    obs = cal.observations
+    others = sorted(obs.other_ids.items(), key=lambda kv: -kv[1])
+    seen = (
+        ", ".join(f"id {i} in {k} of {obs.frames}" for i, k in others[:5])
+        if others
+        else "no marker but the floor markers"
+    )
+    rid = survey.robot_marker.id
+    hint = (
+        f"; is robot_marker.id in {survey.source} {others[0][0]} rather than {rid}?"
+        if others
+        else "; check robot_marker.id and the dictionary in the survey"
+    )
+    return (
+        f"robot marker id {rid} found in {found} of {len(dets)} frames; in the calibration "
+        f"frames the detector saw {seen}{hint}"
+    )
+
+
+def _frame_warnings(
+    source: RandomAccessFrames | VideoFrames,
+    dets: list[Detection],
+    survey: Survey,
+    cal: Calibration,
+) -> list[str]:
+    out = []
+    for status, what in (("undecodable", "could not be decoded"), ("blank", "are blank")):
+        idx = [i for i, d in enumerate(dets) if d.status == status]
+        if idx:
+            out.append(
+                f"{len(idx)} frames {what} (no pose for them): {_names(source, idx)}; "
+                "replace or remove them"
+            )
+    rep = robot_marker_report(dets, survey, cal)
+    if rep and not any(d.corners is not None for d in dets):
+        raise RobotMarkerNotFound(rep)
+    if rep:
+        out.append(rep)
+    return out
 
 
 def _view_warnings(cal: Calibration) -> list[str]:
@@ -284,9 +373,18 @@ def _view_warnings(cal: Calibration) -> list[str]:
         )
     if cal.unseen:
         out.append(f"floor markers {cal.unseen} were never seen")
+    fit = cal.camera_fit
     if cal.intrinsics.source.startswith("estimated"):
+        worst = cal.possible_error_m
         out.append(
-            "camera intrinsics estimated from the floor markers: run "
-            "`station calibrate-camera` for the best parallax correction"
+            f"camera estimated from {fit.mode.removeprefix('estimated from ')}: height "
+            f"{fit.height:.3f} ± {fit.height_sigma:.3f} m, so the height correction may be off by "
+            f"up to {worst * 1e3:.1f} mm (2 sigma) at the edge of the view"
+            + (
+                ": add the camera's measured height to the survey ([camera] height) or run "
+                "`station calibrate-camera`"
+                if worst > POSSIBLE_ERROR_WARN_M
+                else ""
+            )
         )
     return out

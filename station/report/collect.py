@@ -28,6 +28,7 @@ from shared.session import SessionReader
 from shared.trajectory import Trajectory, write_tum
 from station.evaluation import Evaluation, EvaluationError, evaluate
 from station.groundtruth.command import load_intrinsics
+from station.groundtruth.outputs import camera_fit_report
 from station.groundtruth.pipeline import GroundTruth, Options, run_random_access
 from station.groundtruth.sources import SessionFrames
 from station.odometry import calibrated as calib
@@ -82,6 +83,7 @@ def ground_truth(
             "flagged_markers": cal.flagged,
             "camera_height_m": cal.mapping.camera_height,
             "intrinsics": cal.intrinsics.source,
+            "camera_fit": camera_fit_report(cal),
             "warnings": gt.warnings,
         }
         return traj, "overhead camera", quality, gt
