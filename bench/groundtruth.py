@@ -1,16 +1,23 @@
-"""Ground-truth accuracy and throughput, ours against the paper's method (prints figures).
+"""Ground-truth accuracy over random cameras, and throughput (prints figures).
 
-On a simulated session (default 150 s at 10 Hz, the robot driving up to 0.5 m/s
-over the arena), against the simulator's true pose:
-- ours with camera intrinsics from `station calibrate-camera` (run on ChArUco
-  images of the simulated camera), and ours with intrinsics estimated from the
-  floor markers only;
-- the paper's method (warp each whole frame with the TPS, detect there, no
-  height correction), from the same floor-marker observations.
-Throughput: frames per second over the session's 1080p JPEG frames, decode
-included, each method on 1 and on 2 processes, in the same run.
+For each of ``--cameras`` scenes drawn from ``--seed`` (robot/devices/sim/random_scene.py:
+focal length 1000-1800 px, height 2.0-3.5 m, tilt up to 5 deg about both axes,
+yaw, principal point up to 40 px off centre, k1 -0.30..+0.10 with k2 and
+tangential terms; floor markers 8-15 cm, robot marker 10-18 cm at 0.10-0.30 m;
+surveyed corners off by 0.5 mm, printed sizes by 0.2 %, the measured camera
+height by 1 cm), a drive over the arena is rendered to 1080p JPEG files and
+measured, against the true pose, by:
+- (a) ours with intrinsics from `station calibrate-camera` on ChArUco images of
+  that camera;
+- (b) ours, camera estimated with nothing else (floor markers + robot marker);
+- (c) ours, camera estimated with the measured camera height (+/- 1 cm);
+- the paper's method (warp each frame with the TPS, no height correction);
+- an oracle: the simulator's true camera (rays to the marker's plane) and the
+  same detections.
+Throughput: frames per second of the per-frame stage (JPEG decode included) on
+1 and 2 processes, beside the paper's method on the same frames.
 
-    python bench/groundtruth.py [--seconds 150]
+    python bench/groundtruth.py [--cameras 10] [--frames 200] [--seed 7]
 """
 
 from __future__ import annotations
@@ -18,8 +25,6 @@ from __future__ import annotations
 import argparse
 import math
 import multiprocessing
-import os
-import subprocess
 import sys
 import tempfile
 import time
@@ -29,208 +34,273 @@ from pathlib import Path
 import cv2
 import numpy as np
 from rich.console import Console
+from rich.progress import track as progress
 from rich.table import Table
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
-ENV = {**os.environ, "PYTHONPATH": str(REPO)}
 
+from robot.devices.sim.charuco import write_charuco_images  # noqa: E402
+from robot.devices.sim.random_scene import Scene, draw_scene, path, render_folder  # noqa: E402
 from shared.groundtruth.calibration import calibrate, observe_floor  # noqa: E402
-from shared.groundtruth.pose import PoseEstimator  # noqa: E402
-from shared.session import SessionReader  # noqa: E402
-from station.groundtruth.command import load_intrinsics  # noqa: E402
+from shared.groundtruth.mapping import Intrinsics  # noqa: E402
+from shared.groundtruth.pose import rigid_fit_2d  # noqa: E402
+from station.camera_calibration import calibrate as charuco_calibrate  # noqa: E402
+from station.groundtruth.detection import Detection, FrameDetector  # noqa: E402
 from station.groundtruth.paper_method import PaperMethod  # noqa: E402
-from station.groundtruth.pipeline import Options, run_random_access  # noqa: E402
-from station.groundtruth.sources import SessionFrames  # noqa: E402
+from station.groundtruth.pipeline import (  # noqa: E402
+    Options,
+    Segment,
+    detect_all,
+    track_segments,
+)
+from station.groundtruth.sources import ImageFolderFrames  # noqa: E402
+from station.groundtruth.track import Track  # noqa: E402
 
-_state: dict[str, object] = {}
-
-
-def _init(session: str, kind: str, corners: dict[int, np.ndarray], cal: object) -> None:
-    cv2.setNumThreads(1)
-    src = SessionFrames(Path(session))
-    survey = src.survey()
-    _state["src"] = src
-    _state["est"] = (
-        PaperMethod(corners, survey) if kind == "paper" else PoseEstimator(cal.mapping, survey)
-    )  # type: ignore[attr-defined]
-    _state["kind"] = kind
+F = np.ndarray
 
 
-def _work(start: int, stop: int) -> list[tuple[float, float, float] | None]:
-    src: SessionFrames = _state["src"]  # type: ignore[assignment]
-    est = _state["est"]
-    out: list[tuple[float, float, float] | None] = []
-    for i in range(start, stop):
-        gray = src.gray(i)
-        if _state["kind"] == "paper":
-            out.append(est.estimate(gray))  # type: ignore[attr-defined]
-        else:
-            m = est.estimate(gray)  # type: ignore[attr-defined]
-            out.append(None if m is None else (m.x, m.y, m.theta))
+def _errors(x: F, y: F, th: F, poses: F, sxy: F | None = None, sth: F | None = None) -> dict:
+    ok = ~np.isnan(x)
+    d = np.hypot(x - poses[:, 0], y - poses[:, 1])[ok] * 1e3
+    h = np.abs(np.remainder(th - poses[:, 2] + math.pi, 2 * math.pi) - math.pi)[ok]
+    out = {
+        "med": float(np.median(d)) if len(d) else math.nan,
+        "p95": float(np.percentile(d, 95)) if len(d) else math.nan,
+        "hp95": float(np.degrees(np.percentile(h, 95))) if len(h) else math.nan,
+        "cov": float(ok.mean()),
+        "sxy": math.nan,
+        "sth": math.nan,
+    }
+    if sxy is not None and sth is not None and len(d):
+        out["sxy"] = float(np.mean(d <= 2e3 * sxy[ok]))
+        out["sth"] = float(np.mean(h <= 2 * sth[ok]))
     return out
 
 
-def timed_run(
-    session: Path, kind: str, corners: dict[int, np.ndarray], cal: object, n: int, procs: int
-) -> tuple[float, list[tuple[float, float, float] | None]]:
-    """Frames/s of the per-frame stage (workers started and warmed up first)."""
-    ctx = multiprocessing.get_context("spawn")
+def _ours(
+    src: ImageFolderFrames, dets: list[Detection], survey: object, intr: Intrinsics | None
+) -> tuple[Track, object]:
+    n = len(dets)
+    frames = [g for i in range(0, n, max(1, n // 60)) if (g := src.gray(i)) is not None]
+    robot = [d.calibration_corners for d in dets if d.calibration_corners is not None]
+    cal = calibrate(observe_floor(frames, survey), survey, intr, np.stack(robot))  # type: ignore[arg-type]
+    tr = track_segments(src.times_ns, dets, [Segment(0, n, cal)], survey, Options())  # type: ignore[arg-type]
+    return tr, cal
+
+
+def _oracle(scene: Scene, dets: list[Detection], poses: F) -> dict:
+    rm = scene.stated.robot_marker
+    local = rm.corners_in_robot()
+    out = np.full((len(dets), 3), np.nan)
+    for i, d in enumerate(dets):
+        if d.corners is not None:
+            xy = scene.camera.floor_from_pixels(d.corners, rm.height)
+            x, y, th, _ = rigid_fit_2d(local, xy)
+            out[i] = (x, y, th)
+    return _errors(out[:, 0], out[:, 1], out[:, 2], poses)
+
+
+def _paper(src: ImageFolderFrames, scene: Scene, poses: F, step: int) -> tuple[dict, float]:
+    n = len(src.times_ns)
+    obs = observe_floor(
+        (g for i in range(0, n, max(1, n // 60)) if (g := src.gray(i)) is not None), scene.stated
+    )
+    pm = PaperMethod(obs.median(), scene.stated)
+    idx = list(range(0, n, step))
+    out = np.full((len(idx), 3), np.nan)
+    t0 = time.perf_counter()
+    for k, i in enumerate(idx):
+        g = src.gray(i)
+        e = pm.estimate(g) if g is not None else None
+        if e is not None:
+            out[k] = e
+    fps = len(idx) / (time.perf_counter() - t0)
+    return _errors(out[:, 0], out[:, 1], out[:, 2], poses[idx]), fps
+
+
+_tp: dict[str, object] = {}
+
+
+def _tp_init(folder: str, survey: object, stride: int) -> None:
+    cv2.setNumThreads(1)
+    _tp["src"] = ImageFolderFrames(Path(folder), None, 10.0)
+    _tp["det"] = FrameDetector(survey, stride)  # type: ignore[arg-type]
+
+
+def _tp_work(a: int, b: int, decode_only: bool) -> int:
+    src: ImageFolderFrames = _tp["src"]  # type: ignore[assignment]
+    det: FrameDetector = _tp["det"]  # type: ignore[assignment]
+    det.tracker.last = None
+    for i in range(a, b):
+        g = src.gray(i)
+        if not decode_only:
+            det.detect(i, g)
+    return b - a
+
+
+def throughput(folder: Path, survey: object, n: int, procs: int, decode_only: bool) -> float:
+    """Frames/s of the per-frame stage (workers started and warmed up first).
+
+    At the stride of a session of 3000 frames or more (every 10th frame also
+    gives the camera fit its corners); a shorter session refines more frames.
+    """
     with ProcessPoolExecutor(
-        procs, mp_context=ctx, initializer=_init, initargs=(str(session), kind, corners, cal)
+        procs,
+        mp_context=multiprocessing.get_context("spawn"),
+        initializer=_tp_init,
+        initargs=(str(folder), survey, 10),
     ) as pool:
-        list(pool.map(_work, [0] * procs, [1] * procs))  # warm up every worker
+        list(pool.map(_tp_work, [0] * procs, [1] * procs, [decode_only] * procs))
         edges = np.linspace(0, n, procs + 1).round().astype(int)
         t0 = time.perf_counter()
-        parts = list(pool.map(_work, edges[:-1], edges[1:]))
-        wall = time.perf_counter() - t0
-    return n / wall, [p for part in parts for p in part]
-
-
-def errors(est: list[tuple[float, float, float] | None], truth: object) -> dict[str, float]:
-    ok = [i for i, e in enumerate(est) if e is not None and not math.isnan(e[0])]
-    tx, ty, tth = truth.x, truth.y, truth.theta  # type: ignore[attr-defined]
-    d = np.array([math.hypot(est[i][0] - tx[i], est[i][1] - ty[i]) for i in ok]) * 1e3  # type: ignore[index]
-    h = np.degrees([abs(math.remainder(est[i][2] - tth[i], math.tau)) for i in ok])  # type: ignore[index]
-    return {
-        "med": float(np.median(d)),
-        "p95": float(np.percentile(d, 95)),
-        "hmed": float(np.median(h)),
-        "hp95": float(np.percentile(h, 95)),
-        "det": len(ok) / len(est),
-    }
+        list(pool.map(_tp_work, edges[:-1], edges[1:], [decode_only] * procs))
+        return n / (time.perf_counter() - t0)
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
-    ap.add_argument("--seconds", type=float, default=150.0)
-    ap.add_argument("--seed", type=int, default=21)
+    ap.add_argument("--cameras", type=int, default=10)
+    ap.add_argument("--frames", type=int, default=200, help="per camera, at 10 Hz")
+    ap.add_argument("--seed", type=int, default=7)
+    ap.add_argument("--charuco", type=int, default=15, help="ChArUco images per camera")
     args = ap.parse_args()
-    console = Console(width=160)
+    console = Console(width=170)
     work = Path(tempfile.mkdtemp(prefix="bench-gt-"))
-    session = work / "session"
-    console.print(f"simulating {args.seconds:.0f} s with the camera ...")
-    subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "robot.cli",
-            "simulate",
-            "--duration",
-            str(args.seconds),
-            "--seed",
-            str(args.seed),
-            "--out",
-            str(session),
-            "-q",
-        ],
-        env=ENV,
-        check=True,
-    )
-    subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "robot.cli",
-            "simulate-charuco",
-            "--out",
-            str(work / "charuco"),
-            "--count",
-            "20",
-        ],
-        env=ENV,
-        check=True,
-        stdout=subprocess.DEVNULL,
-    )
-    subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "station.cli",
-            "calibrate-camera",
-            str(work / "charuco"),
-            "-o",
-            str(work / "camera.json"),
-        ],
-        env=ENV,
-        check=True,
-        stdout=subprocess.DEVNULL,
-    )
-    truth = SessionReader(session).sim_truth()
-    assert truth is not None
-    src = SessionFrames(session)
-    survey = src.survey()
-    n = len(src.times_ns)
-    v = np.abs(truth.v)
-    console.print(
-        f"{n} frames; robot speed median {np.median(v):.2f} m/s, max {v.max():.2f} m/s; "
-        f"x {truth.x.min():.2f}..{truth.x.max():.2f} m, "
-        f"y {truth.y.min():.2f}..{truth.y.max():.2f} m"
-    )
+    rng = np.random.default_rng(args.seed)
+    modes = ("a", "b", "c", "paper", "oracle")
+    results: dict[str, list[dict]] = {m: [] for m in modes}
+    cams = []
+    fps: dict[str, float] = {}
+    for k in progress(range(args.cameras), description="cameras", console=console):
+        scene = draw_scene(rng)
+        poses = path(args.frames, 10.0, rng)
+        folder = work / f"cam{k}"
+        render_folder(scene, poses, folder, seed=k)
+        src = ImageFolderFrames(folder, None, 10.0)
+        dets = detect_all(src, scene.stated, Options(workers=2), None)
+        if k == 0:
+            for procs in (1, 2):
+                fps[f"JPEG decode alone (baseline), {procs} process(es)"] = throughput(
+                    folder, scene.stated, len(dets), procs, True
+                )
+                fps[f"ours (decode + detect), {procs} process(es)"] = throughput(
+                    folder, scene.stated, len(dets), procs, False
+                )
+        charuco = write_charuco_images(scene.camera, work / f"charuco{k}", count=args.charuco)
+        cc = charuco_calibrate(charuco, tangential=True)
+        calibrated = Intrinsics(cc.K, cc.dist, 1920, 1080, "calibrated: ChArUco")
+        row = {"cam": k, **scene.description}
+        for mode, survey, intr in (
+            ("a", scene.stated, calibrated),
+            ("b", scene.stated, None),
+            ("c", scene.stated_with_height, None),
+        ):
+            tr, cal = _ours(src, dets, survey, intr)
+            e = _errors(tr.x, tr.y, tr.theta, poses, tr.sigma_xy, tr.sigma_theta)
+            fit = cal.camera_fit  # type: ignore[attr-defined]
+            e["H_err"] = (fit.height - scene.camera.center[2]) * 1e3
+            e["H_sig"] = fit.height_sigma * 1e3
+            e["possible"] = cal.possible_error_m * 1e3  # type: ignore[attr-defined]
+            results[mode].append(e)
+        results["oracle"].append(_oracle(scene, dets, poses))
+        e, f = _paper(src, scene, poses, 4)
+        results["paper"].append(e)
+        fps.setdefault("paper's method, 1 process", f)
+        cams.append(row)
 
-    rows = []
-    for name, camera in (
-        ("ours, calibrated intrinsics", work / "camera.json"),
-        ("ours, estimated intrinsics", None),
-    ):
-        gt = run_random_access(src, survey, load_intrinsics(camera), Options(workers=2))
-        tr = gt.track
-        est = [
-            None if s == "missing" else (tr.x[i], tr.y[i], tr.theta[i])
-            for i, s in enumerate(tr.status)
-        ]
-        e = errors(est, truth)
-        e["det"] = tr.coverage()["detected"]
-        rows.append((name, e))
-    obs = observe_floor(
-        (g for i in range(0, n, max(1, n // 60)) if (g := src.gray(i)) is not None), survey
-    )
-    cal = calibrate(obs, survey, load_intrinsics(work / "camera.json"))
-    corners = obs.median()
-    fps: dict[tuple[str, int], float] = {}
-    paper_est: list[tuple[float, float, float] | None] = []
-    for kind in ("ours", "paper"):
-        for procs in (1, 2):
-            f, est_k = timed_run(session, kind, corners, cal, n, procs)
-            fps[(kind, procs)] = f
-            if kind == "paper":
-                paper_est = est_k
-    rows.append(("paper's method (warp, no height correction)", errors(paper_est, truth)))
-
-    t = Table(title="ground truth against the simulator's true pose")
+    t = Table(title="per camera (position mm, heading deg; sigma coverage = share within 2 sigma)")
     for col in (
-        "method",
-        "position median mm",
-        "position p95 mm",
-        "heading median deg",
-        "heading p95 deg",
-        "frames detected",
+        "cam",
+        "f px",
+        "H m",
+        "k1",
+        "h m",
+        "mode",
+        "median",
+        "p95",
+        "hdg p95",
+        "coverage",
+        "2σ xy",
+        "2σ θ",
+        "H err mm",
+        "H σ mm",
+        "possible mm",
     ):
         t.add_column(col, justify="right")
-    for name, e in rows:
-        t.add_row(
-            name,
-            f"{e['med']:.2f}",
-            f"{e['p95']:.2f}",
-            f"{e['hmed']:.3f}",
-            f"{e['hp95']:.3f}",
-            f"{e['det']:.2%}",
-        )
-    t.add_row("goal (ours)", "<= 2", "<= 5", "", "<= 0.3", ">= 99 %")
+    for k, row in enumerate(cams):
+        for mode in modes:
+            e = results[mode][k]
+            t.add_row(
+                str(k) if mode == "a" else "",
+                f"{row['focal_px']:.0f}" if mode == "a" else "",
+                f"{row['height_m']:.2f}" if mode == "a" else "",
+                f"{row['k1']:+.2f}" if mode == "a" else "",
+                f"{row['robot_h_m']:.2f}" if mode == "a" else "",
+                mode,
+                f"{e['med']:.2f}",
+                f"{e['p95']:.2f}",
+                f"{e['hp95']:.3f}",
+                f"{e['cov']:.1%}",
+                f"{e['sxy']:.1%}" if not math.isnan(e["sxy"]) else "",
+                f"{e['sth']:.1%}" if not math.isnan(e["sth"]) else "",
+                f"{e.get('H_err', math.nan):+.0f}" if "H_err" in e else "",
+                f"{e['H_sig']:.0f}" if "H_sig" in e else "",
+                f"{e['possible']:.1f}" if "possible" in e else "",
+            )
     console.print(t)
-    t2 = Table(title="throughput on the 1080p JPEG frames (decode included)")
-    for col in ("method", "1 process fps", "2 processes fps"):
-        t2.add_column(col, justify="right")
-    t2.add_row("ours", f"{fps[('ours', 1)]:.0f}", f"{fps[('ours', 2)]:.0f}")
-    t2.add_row("paper's method", f"{fps[('paper', 1)]:.1f}", f"{fps[('paper', 2)]:.1f}")
-    t2.add_row(
-        "ratio",
-        f"{fps[('ours', 1)] / fps[('paper', 1)]:.1f}x",
-        f"{fps[('ours', 2)] / fps[('paper', 2)]:.1f}x",
-    )
+    s = Table(title=f"over {len(cams)} random cameras: median camera / worst camera")
+    for col in (
+        "mode",
+        "median mm",
+        "p95 mm",
+        "heading p95 deg",
+        "coverage",
+        "2σ xy cover",
+        "2σ θ cover",
+    ):
+        s.add_column(col, justify="right")
+    names = {
+        "a": "(a) calibrated",
+        "b": "(b) estimated, nothing else",
+        "c": "(c) estimated + measured height",
+        "paper": "paper's method",
+        "oracle": "oracle (true camera)",
+    }
+    for mode in modes:
+        r = results[mode]
+
+        def mw(key: str, worst: str, r: list[dict] = r) -> str:
+            v = np.array([e[key] for e in r])
+            w = v.max() if worst == "max" else v.min()
+            return f"{np.median(v):.2f} / {w:.2f}"
+
+        def cw(key: str, r: list[dict] = r) -> str:
+            v = np.array([e[key] for e in r])
+            if np.isnan(v).all():
+                return ""
+            return f"{np.median(v):.1%} / {v.min():.1%}..{v.max():.1%}"
+
+        s.add_row(
+            names[mode],
+            mw("med", "max"),
+            mw("p95", "max"),
+            mw("hp95", "max"),
+            cw("cov"),
+            cw("sxy"),
+            cw("sth"),
+        )
+    s.add_row("goal (b), (c) worst", "<= 2", "<= 5", "<= 0.3", ">= 99 %", "90..99 %", "90..99 %")
+    s.add_row("goal (a)", "<= 1", "", "", "", "90..99 %", "90..99 %")
+    console.print(s)
+    t2 = Table(title="throughput on 1080p JPEG frames (decode included)")
+    t2.add_column("method")
+    t2.add_column("frames/s", justify="right")
+    for name, v in fps.items():
+        t2.add_row(name, f"{v:.0f}")
+    t2.add_row("goal", ">= 200 (2 processes)")
     console.print(t2)
-    console.print("goals: >= 5x the paper's method, >= 200 frames/s on this 2-core machine")
-    console.print(f"(data left in {work})")
+    console.print(f"(frames left in {work})")
 
 
 if __name__ == "__main__":

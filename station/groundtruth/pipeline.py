@@ -37,6 +37,8 @@ from station.groundtruth.track import Track, TrackOptions, track
 U8 = npt.NDArray[np.uint8]
 #: Frames of a segment whose robot-marker corners go into the camera fit (spread evenly).
 ROBOT_CALIBRATION_FRAMES = 300
+#: (a short session gives every frame: its camera fit needs them more than speed)
+CALIBRATION_STRIDE_MIN = 1
 #: Below this share of frames with the robot marker, the run says which markers it saw.
 LOW_DETECTION = 0.5
 #: A possible height-correction error above this makes the estimated-camera note a warning.
@@ -113,7 +115,7 @@ def _blocks(start: int, stop: int, parts: int) -> list[tuple[int, int]]:
 # -- the pipeline ---------------------------------------------------------------------------
 
 
-def _track(
+def track_segments(
     times: npt.NDArray[np.int64],
     dets: list[Detection],
     segments: list[Segment],
@@ -138,6 +140,11 @@ def _track(
             extra[i] = float(cal.camera_fit.parallax_sigma(np.array([r]), h)[0])
     sigma = max(s.calibration.cv.rmse for s in segments)
     half_diag = survey.robot_marker.size / math.sqrt(2.0)
+    # metres per pixel at the marker, the coarsest of the segments' cameras
+    pixel_m = max(
+        (s.calibration.mapping.camera_height - h) / float(s.calibration.intrinsics.K[0, 0])
+        for s in segments
+    )
     return track(
         times,
         meas,
@@ -145,6 +152,7 @@ def _track(
         marker_half_diagonal_m=half_diag,
         opts=opts.track,
         sigma_extra=extra,
+        pixel_m=pixel_m,
     )
 
 
@@ -162,12 +170,12 @@ def _calibrate_range(
     return calibrate(observe_floor(frames, survey), survey, intrinsics, robot_px)
 
 
-def _detect_all(
+def detect_all(
     source: RandomAccessFrames, survey: Survey, opts: Options, progress: Progress | None
 ) -> list[Detection]:
     """The robot marker's corners in every frame, on all cores."""
     n = len(source.times_ns)
-    stride = max(1, n // ROBOT_CALIBRATION_FRAMES)
+    stride = max(CALIBRATION_STRIDE_MIN, n // ROBOT_CALIBRATION_FRAMES)
     jobs = _blocks(0, n, max(1, opts.workers) * 4)
     results: dict[int, list[Detection]] = {}
     if opts.workers <= 1:
@@ -204,7 +212,7 @@ def run_random_access(
         raise ValueError(f"{source.name}: no camera frames")
     warnings: list[str] = []
     times = source.times_ns
-    dets = _detect_all(source, survey, opts, progress)
+    dets = detect_all(source, survey, opts, progress)
     floor_frames = _even(range(n), opts.calibration_frames)
     cal = _calibrate_range(
         (g for i in floor_frames if (g := source.gray(i)) is not None),
@@ -270,7 +278,7 @@ def run_random_access(
             f"floor markers shifted {bump['shift_px']:.1f} px): recalibrated from there"
         )
     return GroundTruth(
-        _track(times, dets, segments, survey, opts),
+        track_segments(times, dets, segments, survey, opts),
         segments,
         bumps,
         warnings + _view_warnings(cal) + _frame_warnings(source, dets, survey, cal),
@@ -288,7 +296,7 @@ def run_video(
     """A video file: one pass (in this process) finds the robot and samples the floor."""
     n = len(source.times_ns)
     sample = set(_even(range(n), opts.calibration_frames))
-    det = FrameDetector(survey, max(1, n // ROBOT_CALIBRATION_FRAMES))
+    det = FrameDetector(survey, max(CALIBRATION_STRIDE_MIN, n // ROBOT_CALIBRATION_FRAMES))
     floor: list[U8] = []
     dets: list[Detection] = []
     for i, gray in source.frames():
@@ -301,7 +309,7 @@ def run_video(
     cal = _calibrate_range(floor, survey, intrinsics, _robot_px(dets, 0, n))
     seg = [Segment(0, n, cal)]
     return GroundTruth(
-        _track(source.times_ns, dets, seg, survey, opts),
+        track_segments(source.times_ns, dets, seg, survey, opts),
         seg,
         [],
         source.warnings + _view_warnings(cal) + _frame_warnings(source, dets, survey, cal),

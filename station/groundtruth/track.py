@@ -25,9 +25,13 @@ F64 = npt.NDArray[np.float64]
 RESEED_AFTER = 3
 #: How the pose's error scale follows from its parts (``track``), set so that the
 #: error stays within 2 sigma in about 95 % of frames over the random cameras of
-#: bench/groundtruth.py.
-XY_MAP, XY_FIT = 1.0, 1.0
-TH_MAP, TH_FIT = 1.0, 1.0
+#: bench/groundtruth.py: the map's share of its held-out residual (held out, a
+#: marker is extrapolated to; the robot is mostly between markers), the share of
+#: the camera fit's height-correction sigma, and the heading's corner noise in
+#: pixels (its error is the detector's: the map moves all four corners alike).
+XY_MAP = 0.5
+XY_PARALLAX = 0.7
+TH_PX = 0.055
 
 
 @dataclass(frozen=True)
@@ -73,14 +77,18 @@ def track(
     marker_half_diagonal_m: float,
     opts: TrackOptions,
     sigma_extra: F64 | None = None,
+    pixel_m: float | None = None,
 ) -> Track:
     """``measurements``: per frame (x, y, theta, corner misfit rms) or None.
 
-    Uncertainty (an estimate, stated as such): a detected pose's centre is the
-    mean of 4 corners, each off by about sqrt(sigma_corner^2 + rms^2), where
-    sigma_corner is the calibration's held-out residual; heading from corners
-    at the marker's half diagonal. Interpolated rows add a quarter of the
-    distance the robot moved across the gap, largest mid-gap.
+    Uncertainty, calibrated on the benchmark's random cameras (``XY_MAP``...):
+    ``sigma_xy`` is the scale of the position error's length (within 2 sigma
+    in about 95 % of frames), from the map's error (``sigma_corner_m``, the
+    calibration's held-out residual) and the height correction's
+    (``sigma_extra`` per frame, from the camera fit's uncertainty);
+    ``sigma_theta`` from the corner noise at the marker's half diagonal
+    (``pixel_m``: metres per pixel at the marker). Interpolated rows add a
+    quarter of the distance the robot moved across the gap, largest mid-gap.
     """
     n = len(t_ns)
     detection = ["not_found"] * n
@@ -132,8 +140,9 @@ def track(
         assert m is not None
         x[i], y[i], th[i] = m[0], m[1], m[2]
         extra = 0.0 if sigma_extra is None else float(sigma_extra[i])
-        sxy[i] = math.hypot(XY_MAP * sigma_corner_m, XY_FIT * m[3], extra)
-        sth[i] = math.hypot(TH_MAP * sigma_corner_m, TH_FIT * m[3]) / marker_half_diagonal_m
+        sxy[i] = math.hypot(XY_MAP * sigma_corner_m, XY_PARALLAX * extra)
+        noise = sigma_corner_m if pixel_m is None else TH_PX * pixel_m
+        sth[i] = noise / marker_half_diagonal_m
         status[i] = "detected"
     # fill short gaps between consecutive accepted detections
     for a, b in itertools.pairwise(accepted):
