@@ -281,7 +281,7 @@ def run_random_access(
         track_segments(times, dets, segments, survey, opts),
         segments,
         bumps,
-        warnings + _view_warnings(cal) + _frame_warnings(source, dets, survey, cal),
+        warnings + view_warnings(cal) + _frame_warnings(source, dets, survey, cal),
         n,
     )
 
@@ -312,7 +312,7 @@ def run_video(
         track_segments(source.times_ns, dets, seg, survey, opts),
         seg,
         [],
-        source.warnings + _view_warnings(cal) + _frame_warnings(source, dets, survey, cal),
+        source.warnings + view_warnings(cal) + _frame_warnings(source, dets, survey, cal),
         n,
     )
 
@@ -372,7 +372,7 @@ def _frame_warnings(
     return out
 
 
-def _view_warnings(cal: Calibration) -> list[str]:
+def view_warnings(cal: Calibration) -> list[str]:
     out = []
     if cal.flagged:
         out.append(

@@ -1,0 +1,78 @@
+"""A camera the simulator's default never is: the estimated mode still meets the goals."""
+
+from __future__ import annotations
+
+import math
+import os
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from robot.devices.sim.random_scene import Scene, draw_scene, path, render_folder
+from shared.groundtruth.calibration import calibrate, observe_floor
+from station.groundtruth.outputs import camera_fit_report
+from station.groundtruth.pipeline import Options, run_random_access, view_warnings
+from station.groundtruth.sources import ImageFolderFrames
+
+FRAMES = 120  # 12 s at 10 Hz
+
+
+Drawn = tuple[Scene, np.ndarray, Path, int]
+
+
+@pytest.fixture(scope="module")
+def drawn(tmp_path_factory: pytest.TempPathFactory) -> Drawn:
+    # a fresh camera each run (the seed is in the failure message), unless GT_SEED pins one
+    seed = int(os.environ.get("GT_SEED", int.from_bytes(os.urandom(4), "little")))
+    rng = np.random.default_rng(seed)
+    scene = draw_scene(rng)
+    poses = path(FRAMES, 10.0, rng)
+    folder = tmp_path_factory.mktemp("random-camera") / "frames"
+    render_folder(scene, poses, folder, seed=seed % 1000)
+    return scene, poses, folder, seed
+
+
+def test_estimated_camera_meets_the_goals_on_a_random_camera(drawn: Drawn) -> None:
+    scene, poses, folder, seed = drawn
+    desc = f"seed {seed}: {scene.description}"
+    assert abs(scene.camera.K[0, 0] - 1400.0) > 1.0 or scene.camera.center[2] != 2.6
+    src = ImageFolderFrames(folder, None, 10.0)
+    gt = run_random_access(src, scene.stated, None, Options(workers=1))
+    tr = gt.track
+    ok = ~np.isnan(tr.x)
+    err = np.hypot(tr.x - poses[:, 0], tr.y - poses[:, 1])[ok]
+    dth = np.abs(np.remainder(tr.theta - poses[:, 2] + math.pi, 2 * math.pi) - math.pi)[ok]
+    assert ok.mean() >= 0.99, desc
+    assert np.median(err) <= 0.002 and np.percentile(err, 95) <= 0.005, (
+        desc,
+        np.percentile(err, [50, 95]),
+    )
+    assert np.degrees(np.percentile(dth, 95)) <= 0.3, desc
+    # the camera's height came from the robot marker, and the report says so
+    rep = camera_fit_report(gt.segments[0].calibration)
+    assert "the robot marker in" in rep["mode"] and not rep["calibrated"], rep
+    true_h = float(scene.camera.center[2])
+    assert abs(rep["height_m"] - true_h) <= max(3 * rep["height_sigma_m"], 0.01), (desc, rep)
+    # sigma_xy is an honest scale: most errors within 2 sigma, and not all by a mile
+    within = np.mean(err <= 2 * tr.sigma_xy[ok])
+    assert within >= 0.8 and np.median(err / tr.sigma_xy[ok]) > 0.1, (desc, within)
+
+
+def test_floor_markers_alone_say_how_far_off_the_height_correction_may_be(drawn: Drawn) -> None:
+    scene, _poses, folder, seed = drawn
+    src = ImageFolderFrames(folder, None, 10.0)
+    frames = [g for i in range(0, FRAMES, 4) if (g := src.gray(i)) is not None]
+    obs = observe_floor(frames, scene.stated)
+    alone = calibrate(obs, scene.stated)  # no robot marker corners, no measured height
+    measured = calibrate(obs, scene.stated_with_height)
+    assert alone.camera_fit.mode == "estimated from the floor markers"
+    assert "a measured camera height" in measured.camera_fit.mode
+    # the floor cannot pin the height: its stated uncertainty is many times the tape's
+    assert alone.camera_fit.height_sigma > 3 * measured.camera_fit.height_sigma, seed
+    assert alone.possible_error_m > 2 * measured.possible_error_m > 0, seed
+    assert abs(measured.camera_fit.height - scene.camera.center[2]) < 0.035, seed
+    (note,) = [w for w in view_warnings(alone) if w.startswith("camera estimated")]
+    assert f"may be off by up to {alone.possible_error_m * 1e3:.1f} mm" in note
+    if alone.possible_error_m > 0.002:
+        assert "add the camera's measured height to the survey ([camera] height)" in note
