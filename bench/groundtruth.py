@@ -69,6 +69,7 @@ def _errors(x: F, y: F, th: F, poses: F, sxy: F | None = None, sth: F | None = N
         "p95": float(np.percentile(d, 95)) if len(d) else math.nan,
         "hp95": float(np.degrees(np.percentile(h, 95))) if len(h) else math.nan,
         "cov": float(ok.mean()),
+        "n": int(ok.sum()),
         "sxy": math.nan,
         "sth": math.nan,
     }
@@ -249,7 +250,10 @@ def main() -> None:
                 f"{e['possible']:.1f}" if "possible" in e else "",
             )
     console.print(t)
-    s = Table(title=f"over {len(cams)} random cameras: median camera / worst camera")
+    s = Table(
+        title=f"over {len(cams)} random cameras: median camera / worst camera; shares: over "
+        "all frames (per-camera range)"
+    )
     for col in (
         "mode",
         "median mm",
@@ -279,7 +283,8 @@ def main() -> None:
             v = np.array([e[key] for e in r])
             if np.isnan(v).all():
                 return ""
-            return f"{np.median(v):.1%} / {v.min():.1%}..{v.max():.1%}"
+            pooled = float(np.average(v, weights=[e["n"] for e in r]))
+            return f"{pooled:.1%} ({v.min():.1%}..{v.max():.1%})"
 
         s.add_row(
             names[mode],

@@ -76,3 +76,36 @@ def test_floor_markers_alone_say_how_far_off_the_height_correction_may_be(drawn:
     assert f"may be off by up to {alone.possible_error_m * 1e3:.1f} mm" in note
     if alone.possible_error_m > 0.002:
         assert "add the camera's measured height to the survey ([camera] height)" in note
+
+
+def test_markers_at_known_heights_pin_the_camera_height() -> None:
+    """Corners projected by a random true camera (0.1 px noise): two boxes 0.5 m high help."""
+    from shared.groundtruth.camera_fit import fit_camera
+    from shared.groundtruth.mapping import estimate_intrinsics
+    from shared.survey import parse_survey
+
+    rng = np.random.default_rng(5)
+    scene = draw_scene(rng)
+    raw = dict(scene.stated.raw)
+    boxes = [
+        {"id": 20 + k, "size": 0.12, "center": [x, 0.75], "height": 0.5}
+        for k, x in enumerate((0.6, 2.4))
+    ]
+    survey = parse_survey({**raw, "floor_markers": raw["floor_markers"] + boxes}, "boxes")
+    obj = np.concatenate([np.c_[m.corners, np.full(4, m.height)] for m in survey.floor_markers])
+    img = scene.camera.project(obj) + rng.normal(0, 0.1, (len(obj), 2))
+    flat = obj[:, 2] == 0
+    groups = {
+        k: (img[flat][4 * k : 4 * k + 4], obj[flat][4 * k : 4 * k + 4, :2])
+        for k in range(int(flat.sum()) // 4)
+    }
+    start = estimate_intrinsics(groups, 1920, 1080)
+    none = np.zeros((0, 4, 2))
+    alone = fit_camera(
+        obj[flat], img[flat], none, scene.stated, start, fixed=False, use_markers_at_height=False
+    )
+    raised = fit_camera(obj, img, none, survey, start, fixed=False, use_markers_at_height=True)
+    true_h = float(scene.camera.center[2])
+    assert raised.mode == "estimated from the floor markers + markers at known heights"
+    assert raised.height_sigma < alone.height_sigma / 3
+    assert abs(raised.height - true_h) < max(3 * raised.height_sigma, 0.01)

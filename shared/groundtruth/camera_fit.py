@@ -43,6 +43,10 @@ _UNDISTORT = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 30, 1e-10)
 #: Weak priors that keep the lens terms sane when the data say little about them:
 #: principal point within tens of pixels of the centre, ordinary distortion.
 PRIOR_SIGMA = {"cx": 50.0, "cy": 50.0, "k1": 0.5, "k2": 0.5, "p1": 0.01, "p2": 0.01}
+#: ... and a focal length within half of the starting guess's either way (one sigma), and
+#: inside hard bounds (times the image width): the floor alone lets it run off.
+FOCAL_PRIOR = 0.5
+FOCAL_BOUNDS = (0.2, 5.0)
 #: Robot-marker frames used at most (spread over the session): more add little.
 MAX_ROBOT_FRAMES = 1500
 #: The robot marker must be seen in this many frames to help.
@@ -120,6 +124,7 @@ class _Problem:
         self.fixed = fixed
         self.measured_height = measured_height
         self.sigma = {"floor": 0.3, "robot": 0.3}  # px, refined from the residuals
+        self.f0 = 0.0  # the focal length's prior centre, set by fit_camera
 
     def unpack(self, x: F64) -> tuple[F64, F64, F64, F64, float]:
         if self.fixed is not None:
@@ -149,6 +154,7 @@ class _Problem:
             ref = {"cx": self.center0[0], "cy": self.center0[1]}
             out["prior"] = np.array(
                 [(vals[k] - ref.get(k, 0.0)) / s for k, s in PRIOR_SIGMA.items()]
+                + [(vals["f"] - self.f0) / (FOCAL_PRIOR * self.f0)]
             )
         return out
 
@@ -219,15 +225,27 @@ def fit_camera(
     if not ok:
         raise ValueError("solvePnP found no camera pose for the floor markers")
     pose = np.r_[np.ravel(rvec), np.ravel(tvec), survey.robot_marker.size]
+    lo = np.full(len(pose), -np.inf)
+    hi = np.full(len(pose), np.inf)
     if fixed:
         x0 = pose
     else:
         k, d = start.K, np.r_[start.dist, np.zeros(5)]
+        prob.f0 = float(k[0, 0])
         x0 = np.r_[k[0, 0], k[0, 2], k[1, 2], d[0], d[1], d[2], d[3], pose]
+        lo = np.r_[FOCAL_BOUNDS[0] * size[0], np.full(6, -np.inf), lo]
+        hi = np.r_[FOCAL_BOUNDS[1] * size[0], np.full(6, np.inf), hi]
+        x0[0] = np.clip(x0[0], lo[0] * 1.01, hi[0] * 0.99)
     # twice: the second time with each group weighted by the scatter the first one left
     for _ in range(2):
         sol = least_squares(
-            prob.residuals, x0, method="trf", loss="huber", f_scale=3.0, x_scale="jac"
+            prob.residuals,
+            x0,
+            method="trf",
+            loss="huber",
+            f_scale=3.0,
+            x_scale="jac",
+            bounds=(lo, hi),
         )
         x0 = sol.x
         g = prob.groups(sol.x)

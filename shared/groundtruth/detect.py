@@ -6,7 +6,8 @@ every image and keeps the corners sharp.
 
 The robot's marker is searched first in a window around where it was in the
 previous frame (a few milliseconds), and only when it is not there in the
-whole frame at half resolution, then refined at full resolution.
+whole frame at half resolution, then refined at full resolution (or, failing
+that, in the whole frame at full resolution).
 """
 
 from __future__ import annotations
@@ -98,9 +99,14 @@ class RobotMarkerTracker:
         half = (gray.shape[1] // 2, gray.shape[0] // 2)
         small = np.asarray(cv2.resize(gray, half, interpolation=cv2.INTER_AREA), dtype=np.uint8)
         coarse = detect_markers(small, self.detector).get(self.marker_id)
-        if coarse is None:
-            self.last = None
-            return None
-        c = self._detect_in(gray, *self._window(gray, coarse * 2.0, 0.5))
+        c = (
+            None
+            if coarse is None
+            else self._detect_in(gray, *self._window(gray, coarse * 2.0, 0.5))
+        )
+        if c is None:
+            # half resolution, or a tight window, can miss a marker the whole frame shows
+            # (seen on random cameras in 1-2 % of frames); paid only while it is lost
+            c = detect_markers(gray, self.detector).get(self.marker_id)
         self.last = c
         return c
