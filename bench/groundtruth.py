@@ -17,7 +17,7 @@ measured, against the true pose, by:
 Throughput: frames per second of the per-frame stage (JPEG decode included) on
 1 and 2 processes, beside the paper's method on the same frames.
 
-    python bench/groundtruth.py [--cameras 10] [--frames 200] [--seed 7]
+    python bench/groundtruth.py [--cameras 10] [--frames 200] [--seed 11]
 """
 
 from __future__ import annotations
@@ -163,7 +163,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     ap.add_argument("--cameras", type=int, default=10)
     ap.add_argument("--frames", type=int, default=200, help="per camera, at 10 Hz")
-    ap.add_argument("--seed", type=int, default=7)
+    ap.add_argument("--seed", type=int, default=11)
     ap.add_argument("--charuco", type=int, default=15, help="ChArUco images per camera")
     args = ap.parse_args()
     console = Console(width=170)
