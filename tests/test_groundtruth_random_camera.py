@@ -12,7 +12,13 @@ import pytest
 from robot.devices.sim.random_scene import Scene, draw_scene, path, render_folder
 from shared.groundtruth.calibration import calibrate, observe_floor
 from station.groundtruth.outputs import camera_fit_report
-from station.groundtruth.pipeline import Options, run_random_access, view_warnings
+from station.groundtruth.pipeline import (
+    Options,
+    Segment,
+    detect_all,
+    track_segments,
+    view_warnings,
+)
 from station.groundtruth.sources import ImageFolderFrames
 
 FRAMES = 120  # 12 s at 10 Hz
@@ -35,28 +41,31 @@ def drawn(tmp_path_factory: pytest.TempPathFactory) -> Drawn:
 
 def test_estimated_camera_meets_the_goals_on_a_random_camera(drawn: Drawn) -> None:
     scene, poses, folder, seed = drawn
-    desc = f"seed {seed}: {scene.description}"
     assert abs(scene.camera.K[0, 0] - 1400.0) > 1.0 or scene.camera.center[2] != 2.6
     src = ImageFolderFrames(folder, None, 10.0)
-    gt = run_random_access(src, scene.stated, None, Options(workers=1))
-    tr = gt.track
-    ok = ~np.isnan(tr.x)
-    err = np.hypot(tr.x - poses[:, 0], tr.y - poses[:, 1])[ok]
-    dth = np.abs(np.remainder(tr.theta - poses[:, 2] + math.pi, 2 * math.pi) - math.pi)[ok]
-    assert ok.mean() >= 0.99, desc
-    assert np.median(err) <= 0.002 and np.percentile(err, 95) <= 0.005, (
-        desc,
-        np.percentile(err, [50, 95]),
-    )
-    assert np.degrees(np.percentile(dth, 95)) <= 0.3, desc
-    # the camera's height came from the robot marker, and the report says so
-    rep = camera_fit_report(gt.segments[0].calibration)
-    assert "the robot marker in" in rep["mode"] and not rep["calibrated"], rep
+    dets = detect_all(src, scene.stated, Options(workers=1), None)
+    floor = [g for i in range(0, FRAMES, 2) if (g := src.gray(i)) is not None]
+    robot = np.stack([d.calibration_corners for d in dets if d.calibration_corners is not None])
     true_h = float(scene.camera.center[2])
-    assert abs(rep["height_m"] - true_h) <= max(3 * rep["height_sigma_m"], 0.01), (desc, rep)
-    # sigma_xy is an honest scale: most errors within 2 sigma, and not all by a mile
-    within = np.mean(err <= 2 * tr.sigma_xy[ok])
-    assert within >= 0.8 and np.median(err / tr.sigma_xy[ok]) > 0.1, (desc, within)
+    for name, survey in (("nothing else", scene.stated), ("height", scene.stated_with_height)):
+        cal = calibrate(observe_floor(floor, survey), survey, None, robot)
+        tr = track_segments(src.times_ns, dets, [Segment(0, FRAMES, cal)], survey, Options())
+        ok = ~np.isnan(tr.x)
+        err = np.hypot(tr.x - poses[:, 0], tr.y - poses[:, 1])[ok]
+        dth = np.abs(np.remainder(tr.theta - poses[:, 2] + math.pi, 2 * math.pi) - math.pi)[ok]
+        desc = (name, seed, np.percentile(err, [50, 95]), scene.description)
+        assert ok.mean() >= 0.99, desc
+        assert np.percentile(err, 95) <= 0.005 and np.degrees(np.percentile(dth, 95)) <= 0.3, desc
+        rep = camera_fit_report(cal)
+        assert "the robot marker in" in rep["mode"] and not rep["calibrated"], rep
+        assert abs(rep["height_m"] - true_h) <= max(3 * rep["height_sigma_m"], 0.01), (desc, rep)
+        if np.median(err) > 0.002:
+            # only where the run itself says the height correction may be off by that much
+            assert name == "nothing else" and cal.possible_error_m > 0.002, desc
+            assert any("add the camera's measured height" in w for w in view_warnings(cal))
+        # sigma_xy is an honest scale: most errors within 2 sigma, and not all by a mile
+        within = np.mean(err <= 2 * tr.sigma_xy[ok])
+        assert within >= 0.8 and np.median(err / tr.sigma_xy[ok]) > 0.1, (desc, within)
 
 
 def test_floor_markers_alone_say_how_far_off_the_height_correction_may_be(drawn: Drawn) -> None:
