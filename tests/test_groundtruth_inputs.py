@@ -200,3 +200,9 @@ def test_the_documented_timestamps_example_reads(tmp_path: Path) -> None:
     block = doc.split("```csv\n", 1)[1].split("```", 1)[0]
     t = read_timestamps(_csv(tmp_path, block))
     assert len(t) >= 3 and (np.diff(t) > 0).all()
+
+
+def test_nanoseconds_since_the_epoch_are_kept_exact(tmp_path: Path) -> None:
+    t = [1_700_000_000_123_456_789 + k * 33_333_333 for k in range(5)]
+    got = read_timestamps(_csv(tmp_path, "t_ns\n" + "".join(f"{v}\n" for v in t)))
+    assert got.tolist() == t

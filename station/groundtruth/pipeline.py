@@ -35,10 +35,9 @@ from station.groundtruth.sources import (
 from station.groundtruth.track import Track, TrackOptions, track
 
 U8 = npt.NDArray[np.uint8]
-#: Frames of a segment whose robot-marker corners go into the camera fit (spread evenly).
+#: Frames whose robot-marker corners go into the camera fit, every k-th of the session
+#: (a shorter session gives every frame: its camera fit needs them more than speed).
 ROBOT_CALIBRATION_FRAMES = 300
-#: (a short session gives every frame: its camera fit needs them more than speed)
-CALIBRATION_STRIDE_MIN = 1
 #: Below this share of frames with the robot marker, the run says which markers it saw.
 LOW_DETECTION = 0.5
 #: A possible height-correction error above this makes the estimated-camera note a warning.
@@ -175,7 +174,7 @@ def detect_all(
 ) -> list[Detection]:
     """The robot marker's corners in every frame, on all cores."""
     n = len(source.times_ns)
-    stride = max(CALIBRATION_STRIDE_MIN, n // ROBOT_CALIBRATION_FRAMES)
+    stride = max(1, n // ROBOT_CALIBRATION_FRAMES)
     jobs = _blocks(0, n, max(1, opts.workers) * 4)
     results: dict[int, list[Detection]] = {}
     if opts.workers <= 1:
@@ -296,7 +295,7 @@ def run_video(
     """A video file: one pass (in this process) finds the robot and samples the floor."""
     n = len(source.times_ns)
     sample = set(_even(range(n), opts.calibration_frames))
-    det = FrameDetector(survey, max(CALIBRATION_STRIDE_MIN, n // ROBOT_CALIBRATION_FRAMES))
+    det = FrameDetector(survey, max(1, n // ROBOT_CALIBRATION_FRAMES))
     floor: list[U8] = []
     dets: list[Detection] = []
     for i, gray in source.frames():

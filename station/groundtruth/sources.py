@@ -133,11 +133,14 @@ def read_timestamps(path: Path) -> npt.NDArray[np.int64]:
                     f"{path}: needs a column {', '.join(TIME_COLUMNS)} (found {', '.join(cols)})"
                 )
             values: list[float] = []
+            exact: list[int] = []  # t_ns as written: a float64 cannot hold 19 digits
             lines: list[int] = []
             for r in reader:
                 try:
                     values.append(float(r[col]))
-                except (TypeError, ValueError):
+                    text = r[col].strip()
+                    exact.append(int(text) if text.lstrip("-").isdigit() else round(values[-1]))
+                except (TypeError, ValueError, OverflowError):
                     raise SourceError(
                         f"{path}: line {reader.line_num}: {col}: not a number: {r[col]!r}"
                     ) from None
@@ -177,6 +180,8 @@ def read_timestamps(path: Path) -> npt.NDArray[np.int64]:
                 f"{path}: {col}: frames {spacing:g} {col} apart (median) is a frame period of "
                 f"{period:.3g} s, outside {lo:g}..{hi:g} s; {hint}".rstrip("; ")
             )
+    if col == "t_ns":
+        return np.asarray(exact, dtype=np.int64)
     return np.round(v * (TIME_COLUMNS[col] * 1e9)).astype(np.int64)
 
 
