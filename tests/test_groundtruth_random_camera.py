@@ -63,9 +63,11 @@ def test_estimated_camera_meets_the_goals_on_a_random_camera(drawn: Drawn) -> No
             # only where the run itself says the height correction may be off by that much
             assert name == "nothing else" and cal.possible_error_m > 0.002, desc
             assert any("add the camera's measured height" in w for w in view_warnings(cal))
-        # sigma_xy is an honest scale: most errors within 2 sigma, and not all by a mile
-        within = np.mean(err <= 2 * tr.sigma_xy[ok])
-        assert within >= 0.8 and np.median(err / tr.sigma_xy[ok]) > 0.1, (desc, within)
+        # sigma_xy is the error's scale, not a multiple of it. (Within one short session
+        # the error is mostly one systematic part, so the share within 2 sigma is nearly
+        # all or nothing; the 90-99 % coverage is over many cameras, in the bench.)
+        ratio = float(np.median(err / tr.sigma_xy[ok]))
+        assert 0.1 < ratio < 3.0, (desc, ratio)
 
 
 def test_floor_markers_alone_say_how_far_off_the_height_correction_may_be(drawn: Drawn) -> None:
