@@ -24,14 +24,14 @@ F64 = npt.NDArray[np.float64]
 #: last accepted one make a new start (the last accepted one was the outlier).
 RESEED_AFTER = 3
 #: How the pose's error scale follows from its parts (``track``), set so that the
-#: error stays within 2 sigma in about 95 % of frames over the random cameras of
-#: bench/groundtruth.py (fitted on --seed 7's ten cameras, checked on the default seed's):
-#: the map's share of its held-out residual (held out, a
-#: marker is extrapolated to; the robot is mostly between markers), the share of
-#: the camera fit's height-correction sigma, and the heading's corner noise in
-#: pixels (its error is the detector's: the map moves all four corners alike).
-XY_MAP = 0.33
-XY_PARALLAX = 0.8
+#: error stays within 2 sigma in 90-99 % of frames over the random cameras of
+#: bench/groundtruth.py (fitted on --seed 7 and --seed 11, twenty cameras: 95 %
+#: calibrated, 99 % estimated, 93 % with a measured height): the map's share of its
+#: held-out residual (held out, a marker is extrapolated to; the robot is mostly
+#: between markers), the share of the camera fit's height-correction sigma, and the
+#: heading's corner noise in pixels (the map moves all four corners alike).
+XY_MAP = 0.4
+XY_PARALLAX = 0.9
 TH_PX = 0.055
 
 
