@@ -27,6 +27,7 @@ from shared.session import SessionReader
 from shared.trajectory import Trajectory
 from station.evaluation import Evaluation, evaluate
 from station.groundtruth.command import load_intrinsics
+from station.groundtruth.outputs import camera_fit_report
 from station.groundtruth.pipeline import GroundTruth, Options, run_random_access
 from station.groundtruth.sources import SessionFrames
 from station.odometry.source import OdometryError
@@ -79,6 +80,7 @@ def ground_truth(folder: Path, camera: Path | None) -> Truth:
             "camera_height_m": cal.mapping.camera_height,
             "camera_position_m": [float(v) for v in cal.mapping.camera.center],
             "intrinsics": cal.intrinsics.source,
+            "camera_fit": camera_fit_report(cal),
             "warnings": gt.warnings,
         }
         return traj, "overhead camera", quality, gt
