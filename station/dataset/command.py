@@ -19,7 +19,9 @@ def add_parser(sub: Any) -> None:
         "dataset",
         help="sessions as a Parquet data set (streams, ground truth, every method's poses)",
     )
-    p.add_argument("sessions", nargs="+", type=Path, metavar="SESSION_DIR")
+    p.add_argument(
+        "sessions", nargs="+", type=Path, metavar="SESSION_DIR", help="session folders to write"
+    )
     p.add_argument("-o", "--out", type=Path, required=True, metavar="DIR", help="the data set")
     p.add_argument("--camera", type=Path, help="camera intrinsics (station calibrate-camera)")
     p.add_argument(
