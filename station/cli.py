@@ -518,7 +518,9 @@ def cmd_survey(args: argparse.Namespace) -> int:
         )
     else:
         warnings = len(problems) - errors
-        t = Table(title=f"{args.file}: {errors} errors, {warnings} warnings")
+        # the file on a line of its own: a table title wraps a long path mid-name
+        print(f"{args.file}: {errors} errors, {warnings} warnings")
+        t = Table()
         for col in ("severity", "marker", "problem"):
             t.add_column(col)
         for p in problems:

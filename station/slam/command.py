@@ -26,10 +26,21 @@ from shared.trajectory import write_tum
 
 def add_slam_parser(sub: Any) -> None:
     p = sub.add_parser("slam", help="SLAM on LiDAR scans: pose graph with loop closures, or RBPF")
-    p.add_argument("source", type=Path, metavar="SESSION_DIR|LOG")
-    p.add_argument("--method", choices=("graph", "rbpf"), default="graph")
-    p.add_argument("--odometry", default="none", help="odometry method for the front end's guesses")
-    p.add_argument("--particles", type=int, default=30, help="particles (rbpf)")
+    p.add_argument(
+        "source", type=Path, metavar="SESSION_DIR|LOG", help="a session folder or a CARMEN log"
+    )
+    p.add_argument(
+        "--method",
+        choices=("graph", "rbpf"),
+        default="graph",
+        help="graph: pose graph with loop closures (GTSAM); rbpf: particle filter (default graph)",
+    )
+    p.add_argument(
+        "--odometry",
+        default="none",
+        help="odometry method for the guesses, or none: the LiDAR front end alone (default none)",
+    )
+    p.add_argument("--particles", type=int, default=30, help="particles, rbpf (default 30)")
     p.add_argument("-o", "--out", type=Path, required=True, help="output folder")
     p.set_defaults(func=cmd_slam)
 
