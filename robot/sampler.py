@@ -7,7 +7,7 @@ previous record, (t_prev, t]. It knows devices and records, nothing about
 clocks, files or sockets: the daemon (real time) and the offline simulation
 (virtual time) both drive it.
 
-A reading is only given for t when a raw sample lies within ``MAX_HOLD_NS``
+A reading is only given for t when a raw sample lies within ``shared.reading_at.MAX_HOLD_NS``
 of it: while a device is lost (a cable pulled) its last value is not carried
 on into later records, which instead have no reading for it (and its health
 in the record says why).
@@ -21,6 +21,7 @@ import numpy as np
 import numpy.typing as npt
 
 from robot.devices.base import Camera, Device, Encoders, Frame, Imu, Lidar
+from shared.reading_at import reading_at
 from shared.records import (
     CameraFrame,
     DriveState,
@@ -33,11 +34,6 @@ from shared.records import (
     pack_f4,
     pack_i8,
 )
-
-#: The farthest a record's reading may be from a raw sample (a lost device's last value
-#: is not a reading of a later time). Far above a stream's sample period (5 ms at 200 Hz)
-#: and a VM's scheduling stalls (< 0.1 s), far below what a human would call "still live".
-MAX_HOLD_NS = 250_000_000
 
 
 class _Stream:
@@ -65,21 +61,7 @@ class _Stream:
         if self._prev_t is not None and self._prev_v is not None:
             ts = np.concatenate([[self._prev_t], ts])
             vs = np.concatenate([self._prev_v[None, :], vs])
-        if len(ts) == 0:
-            return None
-        i = int(np.searchsorted(ts, t, side="left"))
-        if i == 0 or i >= len(ts):
-            # nothing before t (hold the first) or nothing after t yet (hold the last),
-            # but only a sample near t: else the device has gone quiet and there is no reading
-            j = 0 if i == 0 else len(ts) - 1
-            if abs(int(ts[j]) - t) > MAX_HOLD_NS:
-                return None
-            return int(ts[j]), vs[j].tolist()
-        t0, t1 = int(ts[i - 1]), int(ts[i])
-        f = (t - t0) / (t1 - t0) if t1 > t0 else 0.0
-        value = vs[i - 1] + f * (vs[i] - vs[i - 1])
-        nearest = t0 if t - t0 <= t1 - t else t1
-        return nearest, value.tolist()
+        return reading_at(ts, vs, t)
 
     def take_until(self, t: int) -> tuple[npt.NDArray[np.int64], npt.NDArray[np.float64]]:
         """Remove and return the samples captured at or before t."""

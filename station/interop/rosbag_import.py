@@ -27,9 +27,9 @@ from typing import Any
 
 import cv2
 import numpy as np
-import numpy.typing as npt
 
 from shared import __version__
+from shared.reading_at import reading_at
 from shared.recordlog import LogWriter
 from shared.records import (
     ENCODER_CHANNELS,
@@ -51,7 +51,6 @@ from shared.textfile import read_user_text
 from station.interop import messages as m
 
 BASE_NS = 1_000_000_000  # the imported session's clock at the bag's first stamp
-MAX_HOLD_NS = 250_000_000  # as the robot's sampler: no reading from a sample further away
 DEFAULT_TRACK_WIDTH = 0.36  # the robot config's default, for the track speeds of a command
 
 #: what each role accepts, in order of preference
@@ -201,21 +200,6 @@ def _sorted(t: list[int], v: list[list[float]], width: int) -> tuple[Any, Any]:
     return ta[order], va[order]
 
 
-def _value_at(ts: npt.NDArray[np.int64], vs: Any, t: int) -> tuple[int, list[float]] | None:
-    """As the robot's sampler: interpolated between the two samples around t, or held."""
-    if not len(ts):
-        return None
-    i = int(np.searchsorted(ts, t, side="left"))
-    if i == 0 or i >= len(ts):
-        j = 0 if i == 0 else len(ts) - 1
-        if abs(int(ts[j]) - t) > MAX_HOLD_NS:
-            return None
-        return int(ts[j]), vs[j].tolist()
-    t0, t1 = int(ts[i - 1]), int(ts[i])
-    f = (t - t0) / (t1 - t0) if t1 > t0 else 0.0
-    return (t0 if t - t0 <= t1 - t else t1), (vs[i - 1] + f * (vs[i] - vs[i - 1])).tolist()
-
-
 def _channels(names: list[str], width: int) -> list[str]:
     """The bag's joint names when they are odomlab's, else odomlab's names in the bag's order."""
     if names and all(n in ENCODER_CHANNELS for n in names):
@@ -239,7 +223,7 @@ def build_records(st: _Streams, track_width: float) -> tuple[list[Record], list[
             continue  # a repeated frame time: one record per instant
         j_imu = int(np.searchsorted(it, t, side="right"))
         j_enc = int(np.searchsorted(et, t, side="right"))
-        imu_at, enc_at = _value_at(it, iv, t), _value_at(et, ev, t)
+        imu_at, enc_at = reading_at(it, iv, t), reading_at(et, ev, t)
         lidar = []
         while i_scan < len(scans) and scans[i_scan].t_end_ns <= t:
             lidar.append(scans[i_scan])
