@@ -35,15 +35,11 @@ class _Cursor:
         self.next_step = world.now_step
 
     def take(self) -> tuple[npt.NDArray[np.int64], npt.NDArray[np.float64]]:
+        """Times and rows (a view into the world: use it before the world advances)."""
         self.world.advance_to(self.clock.now_ns())
         last = self.world.now_step
-        rows = self.world.history(self.next_step, last)
-        times = self.world.history_times(self.next_step, last)
-        self.next_step = last + 1
-        # keep steps on this sensor's own grid
-        steps = np.arange(last + 1 - len(rows), last + 1)
-        keep = steps % self.every == 0
-        return times[keep], rows[keep]
+        first, self.next_step = self.next_step, last + 1
+        return self.world.span(first, last, self.every)
 
 
 class SimEncoders:
@@ -61,16 +57,13 @@ class SimEncoders:
     ) -> None:
         self._cursor = _Cursor(world, clock, round(world.cfg.physics_hz / rate_hz))
         circumference = 2 * math.pi * world.cfg.robot.sprocket_radius
-        self._rotary_per_m = rotary_cpr / circumference
-        self._optical_per_m = optical_cpr / circumference
+        rotary, optical = rotary_cpr / circumference, optical_cpr / circumference
+        # counts per metre of the world's columns DL, DR (signed), AL, AR (travelled)
+        self._per_m = np.array([rotary, rotary, optical, optical])
 
     def read(self) -> EncoderBatch:
         t, rows = self._cursor.take()
-        counts = np.empty((len(t), 4), dtype=np.int64)
-        counts[:, 0] = np.floor(rows[:, W.DL] * self._rotary_per_m)
-        counts[:, 1] = np.floor(rows[:, W.DR] * self._rotary_per_m)
-        counts[:, 2] = np.floor(rows[:, W.AL] * self._optical_per_m)
-        counts[:, 3] = np.floor(rows[:, W.AR] * self._optical_per_m)
+        counts = np.floor(rows[:, W.DL : W.AR + 1] * self._per_m).astype(np.int64)
         return EncoderBatch(t_ns=t, counts=counts)
 
     def health(self) -> Health:
@@ -93,33 +86,31 @@ class SimImu:
         self._dt = every / world.cfg.physics_hz
         self._cfg = cfg
         self._rng = np.random.default_rng([seed, 7])
-        self._gyro_bias = self._rng.normal(0.0, cfg.gyro_bias_sigma, 3)
-        self._accel_bias = self._rng.normal(0.0, cfg.accel_bias_sigma, 3)
+        gyro_bias = self._rng.normal(0.0, cfg.gyro_bias_sigma, 3)
+        accel_bias = self._rng.normal(0.0, cfg.accel_bias_sigma, 3)
+        # gyro and accelerometer side by side, one (n, 6) array: half the numpy calls
+        self._bias = np.concatenate([gyro_bias, accel_bias])
+        sq = math.sqrt(self._dt)
+        self._walk = np.repeat([cfg.gyro_bias_walk * sq, cfg.accel_bias_walk * sq], 3)
+        self._white = np.repeat([cfg.gyro_noise, cfg.accel_noise], 3)
 
     def read(self) -> ImuBatch:
         t, rows = self._cursor.take()
         n = len(t)
-        c = self._cfg
-        rng = self._rng
-        sq = math.sqrt(self._dt)
-        # one draw for the four noises (normal(0, s) is s times the standard normal, in order)
-        z = rng.standard_normal((4, n, 3))
-        g_drift = np.cumsum(c.gyro_bias_walk * sq * z[0], axis=0)
-        a_drift = np.cumsum(c.accel_bias_walk * sq * z[1], axis=0)
-        g_bias = self._gyro_bias + g_drift
-        a_bias = self._accel_bias + a_drift
+        # one draw for the four noises (normal(0, s) is s times the standard normal, in
+        # order): gyro walk, accel walk, gyro white, accel white, each (n, 3), made into
+        # [walks side by side, whites side by side], each (n, 6)
+        z = self._rng.standard_normal((2, 2, n, 3)).transpose(0, 2, 1, 3).reshape(2, n, 6)
+        bias = self._bias + np.add.accumulate(self._walk * z[0], axis=0)
         if n:
-            self._gyro_bias = g_bias[-1].copy()
-            self._accel_bias = a_bias[-1].copy()
-        true_g = np.zeros((n, 3))
-        true_g[:, 2] = rows[:, W.W]
-        true_a = np.zeros((n, 3))
-        true_a[:, 0] = rows[:, W.AX]
-        true_a[:, 1] = rows[:, W.V] * rows[:, W.W]  # centripetal
-        true_a[:, 2] = GRAVITY
-        gyro = true_g + g_bias + c.gyro_noise * z[2]
-        accel = true_a + a_bias + c.accel_noise * z[3]
-        return ImuBatch(t_ns=t, gyro=gyro, accel=accel)
+            self._bias = bias[-1].copy()
+        true = np.zeros((n, 6))  # gyro x, y, z, accel x, y, z
+        true[:, 2] = rows[:, W.W]
+        true[:, 3] = rows[:, W.AX]
+        true[:, 4] = rows[:, W.V] * rows[:, W.W]  # centripetal
+        true[:, 5] = GRAVITY
+        both = true + bias + self._white * z[1]
+        return ImuBatch(t_ns=t, gyro=both[:, :3], accel=both[:, 3:])
 
     def health(self) -> Health:
         return Health()
@@ -153,10 +144,12 @@ class SimLidar:
         self._next_start = world.start_ns
         self._rng = np.random.default_rng([seed, 11])
         self._angles = np.linspace(0.0, 2 * math.pi, cfg.beams, endpoint=False)
+        self._beam_offsets = np.arange(cfg.beams, dtype=np.int64) * (self._period_ns // cfg.beams)
         # walls as segments (x0, y0, x1, y1): the arena's rectangle
         w, h = arena.width, arena.height
         self._size = (w, h)
         self._walls = np.array([[0, 0, w, 0], [w, 0, w, h], [w, h, 0, h], [0, h, 0, 0]], float)
+        self._far_walls = np.array([[w], [h]])  # per axis, the wall a positive direction meets
         self._map = read_map_server(cfg.world_map) if cfg.world_map else None
 
     def read(self) -> list[Scan]:
@@ -166,7 +159,7 @@ class SimLidar:
         while self._next_start + self._period_ns <= now:
             t0 = self._next_start
             t1 = t0 + self._period_ns * (n - 1) // n
-            times = t0 + (np.arange(n) * (self._period_ns // n)).astype(np.int64)
+            times = t0 + self._beam_offsets
             poses = self._world.poses_at(times)
             ranges = self._cast(poses)
             scans.append(
@@ -184,34 +177,34 @@ class SimLidar:
             best[best <= 0] = np.inf
             return self._noisy(best)
         ang = poses[:, 2] + self._angles
-        dx, dy = np.cos(ang), np.sin(ang)
-        ox, oy = poses[:, 0], poses[:, 1]
+        d = np.array((np.cos(ang), np.sin(ang)))  # ray directions, rows x and y
+        o = poses[:, :2].T  # ray origins, rows x and y
+        lo, hi = np.minimum.reduce(o, axis=1), np.maximum.reduce(o, axis=1)
         w, h = self._size
-        if ox.min() > 0 and oy.min() > 0 and ox.max() < w and oy.max() < h:
-            best = self._inside(ox, oy, dx, dy)
+        if lo[0] > 0 and lo[1] > 0 and hi[0] < w and hi[1] < h:
+            best = self._inside(o, d)
         else:
-            best = self._outside(ox, oy, dx, dy)
+            best = self._outside(o[0], o[1], d[0], d[1])
         return self._noisy(best)
 
     def _noisy(self, best: npt.NDArray[np.float64]) -> npt.NDArray[np.float64]:
         c = self._cfg
         ranges = best + self._rng.normal(0.0, c.range_noise, len(best))
-        lost = (
-            ~np.isfinite(best)
-            | (best > c.max_range)
-            | (best < c.min_range)
-            | (self._rng.random(len(best)) < c.dropout)
-        )
-        ranges[lost] = 0.0
-        return ranges
+        # a return: within range (not inf or nan) and not dropped
+        seen = (best >= c.min_range) & (best <= c.max_range)
+        seen &= self._rng.random(len(best)) >= c.dropout
+        return np.where(seen, ranges, 0.0)
 
-    def _inside(self, ox: FloatArray, oy: FloatArray, dx: FloatArray, dy: FloatArray) -> FloatArray:
-        """Ray lengths to the walls from inside the rectangle: the nearer of its x and y walls."""
-        w, h = self._size
-        with np.errstate(divide="ignore", invalid="ignore"):
-            tx = np.where(dx > 1e-12, (w - ox) / dx, np.where(dx < -1e-12, -ox / dx, np.inf))
-            ty = np.where(dy > 1e-12, (h - oy) / dy, np.where(dy < -1e-12, -oy / dy, np.inf))
-        return np.minimum(tx, ty)
+    def _inside(self, o: FloatArray, d: FloatArray) -> FloatArray:
+        """Ray lengths to the walls from inside the rectangle: the nearer of its x and y walls.
+
+        ``o`` and ``d`` are the rays' origins and directions, (2, beams), rows x and y.
+        """
+        # the wall ahead on each axis: at the far side (width/height) or at 0
+        ahead = np.where(d > 0, self._far_walls, 0.0) - o
+        t = np.full(d.shape, np.inf)  # parallel to that axis's walls: never meets them
+        np.divide(ahead, d, out=t, where=np.abs(d) > 1e-12)
+        return np.minimum(t[0], t[1])
 
     def _outside(
         self, ox: FloatArray, oy: FloatArray, dx: FloatArray, dy: FloatArray

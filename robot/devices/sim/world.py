@@ -55,8 +55,8 @@ class World:
         self._setpoint = (0.0, 0.0)
         self._pending: deque[tuple[int, float, float]] = deque()  # (first step, left, right)
         x, y, th = r.start_pose
-        # state: x, y, theta, v, w, vl, vr, dist_l, dist_r, absdist_l, absdist_r, slip
-        self._state = [x, y, th, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, r.longitudinal_slip]
+        # state: x, y, theta, v, w, vl, vr, dist_l, dist_r, absdist_l, absdist_r
+        self._state = [x, y, th, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0]
         self._step = 0
         self.start_ns = start_ns
         cap = int(HISTORY_S * cfg.physics_hz) + 1
@@ -64,9 +64,12 @@ class World:
         self._hist_t = np.zeros(cap, dtype=np.int64)
         self._base = 0  # absolute step index of row 0
         self._rows = 0
-        self._noise = self._rng.standard_normal(4096)
-        self._noise_i = 0
-        self._ax = 0.0
+        self._reset_step = -1  # the last step whose pose reset_pose set (theta may jump there)
+        self._offsets = self.dt_ns * np.arange(BLOCK_STEPS, dtype=np.int64)
+        # 1 - the slip share of each step, drawn ahead (it depends on nothing but its noise)
+        self._slip = r.longitudinal_slip
+        self._grips: list[float] = []
+        self._grip_i = 0
         self._record_row()
 
     # -- inputs ---------------------------------------------------------------
@@ -86,6 +89,7 @@ class World:
             s = self._state
             s[0], s[1], s[2] = x, y, theta
             self._hist[self._rows - 1, X : TH + 1] = (x, y, theta)
+            self._reset_step = self._step
 
     # -- physics ----------------------------------------------------------------
 
@@ -102,69 +106,87 @@ class World:
             while self._step < target:
                 self._physics_steps(min(target - self._step, BLOCK_STEPS))
 
-    def _take_noise(self, k: int) -> npt.NDArray[np.float64]:
-        """The next ``k`` values of the noise stream (the same stream, however it is cut)."""
+    def _take_grips(self, k: int) -> list[float]:
+        """1 - the slip share, for the next ``k`` steps (the same values however they are cut)."""
         parts = []
         while k > 0:
-            if self._noise_i >= len(self._noise):
-                self._noise = self._rng.standard_normal(4096)
-                self._noise_i = 0
-            take = min(k, len(self._noise) - self._noise_i)
-            parts.append(self._noise[self._noise_i : self._noise_i + take])
-            self._noise_i += take
+            if self._grip_i >= len(self._grips):
+                self._grips = self._slip_walk(self._rng.standard_normal(4096).tolist())
+                self._grip_i = 0
+            take = min(k, len(self._grips) - self._grip_i)
+            parts.append(self._grips[self._grip_i : self._grip_i + take])
+            self._grip_i += take
             k -= take
-        return np.concatenate(parts) if len(parts) != 1 else parts[0]
+        return parts[0] if len(parts) == 1 else [s for p in parts for s in p]
 
-    def _physics_steps(self, k: int) -> None:
-        """``k`` steps of the motor lag, the slip model and the pose.
+    def _slip_walk(self, noise: list[float]) -> list[float]:
+        """1 - the slip share, which wanders: a random walk pulled to its mean, within [0, 0.5].
 
-        A plain loop on local floats: the blocks are short (the operator and the
-        sensors ask for the pose every few steps), where numpy's per-call cost
-        would exceed the arithmetic. The rows go into the history in one copy.
+        It depends on nothing but its noise, so it is drawn a few thousand steps
+        ahead, in one loop that does nothing else.
         """
         r = self.cfg.robot
-        dt, dt_ns, alpha = self.dt, self.dt_ns, self._alpha
-        track, icr_base, icr_per = r.track_width, r.icr_base, r.icr_per_rad_s
-        q = r.slip_noise * math.sqrt(dt)
-        mean_slip, pull = r.longitudinal_slip, min(1.0, dt / 2.0)
-        cos, sin = math.cos, math.sin
-        x, y, th, v, w, vl, vr, dl, dr, al, ar, slip = self._state
-        sl, sr = self._setpoint
-        pending = self._pending
-        first = self._step + 1
-        t0 = self.step_time(first)
-        rows = []
-        for j, n in enumerate(self._take_noise(k).tolist()):
-            while pending and pending[0][0] <= first + j:
-                _, sl, sr = pending.popleft()
-            vl += (sl - vl) * alpha
-            vr += (sr - vr) * alpha
-            w_track = (vr - vl) / track
-            chi = icr_base + icr_per * abs(w_track)
-            # the slip share wanders (a bounded random walk around its mean)
+        q = r.slip_noise * math.sqrt(self.dt)
+        mean_slip, pull = r.longitudinal_slip, min(1.0, self.dt / 2.0)
+        slip = self._slip
+        out = []
+        for n in noise:
             slip += q * n
             slip += (mean_slip - slip) * pull
             if slip < 0.0:  # (if, not min/max: two calls a step add up)
                 slip = 0.0
             elif slip > 0.5:
                 slip = 0.5
+            out.append(1.0 - slip)
+        self._slip = slip
+        return out
+
+    def _physics_steps(self, k: int) -> None:
+        """``k`` steps of the motor lag, the slip model and the pose.
+
+        A plain loop on local floats: the blocks are short (the operator asks for
+        the pose every 10 steps), where numpy's per-call cost exceeds the
+        arithmetic (a numpy version over the block, same results to the bit, took
+        twice as long). The rows go into the history in one copy.
+        """
+        r = self.cfg.robot
+        dt, alpha = self.dt, self._alpha
+        track, icr_base, icr_per = r.track_width, r.icr_base, r.icr_per_rad_s
+        cos, sin = math.cos, math.sin
+        x, y, th, v, w, vl, vr, dl, dr, al, ar = self._state
+        sl, sr = self._setpoint
+        pending = self._pending
+        first = self._step + 1
+        change = pending[0][0] if pending else first + k  # the next step with new set-points
+        flat: list[float] = []  # the rows one after another (the quickest way into numpy)
+        row = flat.extend
+        for j, grip in enumerate(self._take_grips(k), first):
+            if j >= change:
+                while pending and pending[0][0] <= j:
+                    _, sl, sr = pending.popleft()
+                change = pending[0][0] if pending else first + k
+            vl += (sl - vl) * alpha
+            vr += (sr - vr) * alpha
+            w_track = (vr - vl) / track
             v_prev = v
-            v = 0.5 * (vl + vr) * (1.0 - slip)
-            w = w_track / chi
-            th_mid = th + 0.5 * w * dt
+            v = 0.5 * (vl + vr) * grip
+            w = w_track / (icr_base + icr_per * abs(w_track))
+            turn = w * dt
+            th_mid = th + 0.5 * turn  # (0.5 * w * dt, to the bit: halving is exact)
             x += v * cos(th_mid) * dt
             y += v * sin(th_mid) * dt
-            th += w * dt
+            th += turn
             dl += vl * dt
             dr += vr * dt
             al += abs(vl) * dt
             ar += abs(vr) * dt
-            ax = (v - v_prev) / dt
-            rows.append((t0 + j * dt_ns, x, y, th, v, w, vl, vr, ax, dl, dr, al, ar))
+            row((0.0, x, y, th, v, w, vl, vr, (v - v_prev) / dt, dl, dr, al, ar))
         self._setpoint = (sl, sr)
-        self._state = [x, y, th, v, w, vl, vr, dl, dr, al, ar, slip]
-        self._ax = ax
-        self._append_rows(np.array(rows), t0 + dt_ns * np.arange(k, dtype=np.int64))
+        self._state = [x, y, th, v, w, vl, vr, dl, dr, al, ar]
+        block = np.fromiter(flat, np.float64, k * COLUMNS).reshape(k, COLUMNS)
+        t = self.step_time(first) + self._offsets[:k]
+        block[:, T] = t
+        self._append_rows(block, t)
         self._step += k
 
     def _append_rows(self, rows: npt.NDArray[np.float64], t: npt.NDArray[np.int64]) -> None:
@@ -181,28 +203,27 @@ class World:
 
     def _record_row(self) -> None:
         s = self._state
-        row = np.empty((1, COLUMNS))
+        row = np.zeros((1, COLUMNS))  # at rest: no acceleration
         row[0, X : W + 1] = s[0:5]
         row[0, VL], row[0, VR], row[0, DL], row[0, DR] = s[5], s[6], s[7], s[8]
-        row[0, AL], row[0, AR], row[0, AX] = s[9], s[10], self._ax
+        row[0, AL], row[0, AR] = s[9], s[10]
         t = self.step_time(self._step)
         row[0, T] = t
         self._append_rows(row, np.array([t], dtype=np.int64))
 
     # -- queries ----------------------------------------------------------------
 
-    def history(self, first_step: int, last_step: int) -> npt.NDArray[np.float64]:
-        """Rows for absolute steps [first_step, last_step] that are still kept (copy)."""
+    def span(
+        self, first_step: int, last_step: int, every: int
+    ) -> tuple[npt.NDArray[np.int64], npt.NDArray[np.float64]]:
+        """Times (a copy) and rows (a view, valid until the world next advances) of the
+        absolute steps in [first_step, last_step] that are multiples of ``every`` and still kept.
+        """
         with self._lock:
             lo = max(first_step - self._base, 0)
+            lo += -(self._base + lo) % every  # onto the sensor's grid
             hi = min(last_step - self._base + 1, self._rows)
-            return self._hist[lo:hi].copy() if hi > lo else np.zeros((0, COLUMNS))
-
-    def history_times(self, first_step: int, last_step: int) -> npt.NDArray[np.int64]:
-        with self._lock:
-            lo = max(first_step - self._base, 0)
-            hi = min(last_step - self._base + 1, self._rows)
-            return self._hist_t[lo:hi].copy()
+            return self._hist_t[lo:hi:every].copy(), self._hist[lo:hi:every]
 
     def pose_at(self, t_ns: int) -> Pose:
         """The true pose at t_ns, interpolated between physics steps (advances if needed)."""
@@ -227,19 +248,20 @@ class World:
             )
 
     def poses_at(self, t_ns: npt.NDArray[np.int64]) -> npt.NDArray[np.float64]:
-        """Vectorised true (x, y, theta) at many times within the kept history."""
+        """Vectorised true (x, y, theta) at many ascending times within the kept history."""
         with self._lock:
-            self.advance_to(int(t_ns.max()))
-            # only the rows around the queried times (one revolution, not the whole history)
-            lo = max(int(np.searchsorted(self._hist_t[: self._rows], t_ns.min(), "right")) - 1, 0)
-            hi = min(int(np.searchsorted(self._hist_t[: self._rows], t_ns.max())) + 1, self._rows)
-            ts = self._hist_t[lo:hi].astype(np.float64)
+            first, last = int(t_ns[0]), int(t_ns[-1])
+            self.advance_to(last)
+            # only the rows around the queried times (one revolution, not the whole history);
+            # rows are consecutive steps on the fixed grid: the indices are arithmetic
+            lo = max((first - self.start_ns) // self.dt_ns - self._base, 0)
+            hi = min(-((self.start_ns - last) // self.dt_ns) - self._base + 1, self._rows)
             h = self._hist[lo:hi]
+            ts = h[:, T]  # the step times (exact in float64)
             tq = t_ns.astype(np.float64)
             th = h[:, TH]
-            if len(th) > 1 and np.abs(np.diff(th)).max() > math.pi:
-                th = np.unwrap(th)  # a jump (reset_pose); steps alone never turn that far
-            return np.stack(
-                [np.interp(tq, ts, h[:, X]), np.interp(tq, ts, h[:, Y]), np.interp(tq, ts, th)],
-                axis=1,
-            )
+            jump = self._reset_step > self._base + lo  # steps alone never turn by pi
+            if jump and len(th) > 1 and np.abs(np.diff(th)).max() > math.pi:
+                th = np.unwrap(th)
+            xyt = (np.interp(tq, ts, h[:, X]), np.interp(tq, ts, h[:, Y]), np.interp(tq, ts, th))
+            return np.array(xyt).T
