@@ -254,8 +254,11 @@ class World:
             self.advance_to(last)
             # only the rows around the queried times (one revolution, not the whole history);
             # rows are consecutive steps on the fixed grid: the indices are arithmetic
-            lo = max((first - self.start_ns) // self.dt_ns - self._base, 0)
-            hi = min(-((self.start_ns - last) // self.dt_ns) - self._base + 1, self._rows)
+            # (at least one row: times outside the history hold its first or last pose)
+            rows = self._rows
+            at_or_before = min(max((first - self.start_ns) // self.dt_ns - self._base + 1, 0), rows)
+            before = min(max(-((self.start_ns - last) // self.dt_ns) - self._base, 0), rows)
+            lo, hi = max(at_or_before - 1, 0), min(before + 1, rows)
             h = self._hist[lo:hi]
             ts = h[:, T]  # the step times (exact in float64)
             tq = t_ns.astype(np.float64)
