@@ -1,7 +1,7 @@
 """Benchmark the control link on loopback (prints figures, asserts nothing).
 
 It starts a real ``robotd run --sim`` with fresh CurveZMQ keys on free loopback
-ports (as tests/conftest.py's RobotLink does) and measures:
+ports (``odomlab_testkit.robotd``, as the tests do) and measures:
 
 1. archive download throughput of a session of --size-gb through
    ``station.pull.pull_session`` (the code of ``station pull``), against a plain
@@ -59,9 +59,10 @@ from rich.table import Table
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
+from odomlab_testkit.robotd import Robotd  # noqa: E402
 from shared.archive import archive_layout  # noqa: E402
 from shared.session import read_manifest  # noqa: E402
-from station.client import RobotClient, RobotTimeout  # noqa: E402
+from station.client import RobotClient  # noqa: E402
 from station.config import load_station_config  # noqa: E402
 from station.pull import DEFAULT_CHUNK_BYTES, DEFAULT_WINDOW, pull_session  # noqa: E402
 
@@ -82,79 +83,16 @@ def run(*args: str) -> subprocess.CompletedProcess[str]:
     return r
 
 
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port: int = s.getsockname()[1]
-        return port
+class Robot(Robotd):
+    """robotd on loopback with fresh keys (kept in --workdir), and a station config for it."""
 
-
-class Robot:
-    """robotd on loopback with fresh keys, and a station config that reaches it."""
-
-    def __init__(
-        self, root: Path, *, insecure: bool = False, ready_timeout_s: float = 30.0
-    ) -> None:
-        self.state = root / "robot"
-        self.insecure = insecure
-        keys = root / "station-keys"
-        py = sys.executable
-        if not (self.state / "keys" / "robot.key").exists():
-            run(py, "-m", "robot.cli", "keys", "init", "--sim", "--state-dir", str(self.state))
-        if not (keys / "station.key").exists():
-            run(py, "-m", "station.cli", "keys", "init", "--keys-dir", str(keys))
-        run(py, "-m", "robot.cli", "keys", "authorize", "--sim", "--state-dir", str(self.state),
-            str(keys / "station.key"))  # fmt: skip
-        control, telemetry = free_port(), free_port()
-        self.config = root / "station.toml"
-        self.config.write_text(
-            f'robot = "127.0.0.1"\ncontrol_port = {control}\ntelemetry_port = {telemetry}\n'
-            f'robot_key = "{self.state / "keys" / "robot.key"}"\nkeys_dir = "{keys}"\n'
-            f'data_dir = "{root / "data"}"\ntimeout_s = 30\n'
-        )
-        self.log = open(root / "robotd.log", "a")  # noqa: SIM115 (closed in stop())
-        self.proc = subprocess.Popen(
-            [py, "-m", "robot.cli", "run", "--sim", "--state-dir", str(self.state),
-             "--control-port", str(control), "--telemetry-port", str(telemetry),
-             *(["--insecure"] if insecure else [])],
-            stdout=self.log, stderr=subprocess.STDOUT, env=ENV,
-        )  # fmt: skip
-        try:
-            self.wait_ready(ready_timeout_s)
-        except BaseException:
-            self.stop()  # never leave a robotd behind
-            raise
-
-    def wait_ready(self, timeout_s: float = 30.0) -> None:
-        """Until robotd answers: it must bind and load the authorized keys first."""
-        deadline = time.monotonic() + timeout_s
-        while time.monotonic() < deadline:
-            if self.proc.poll() is not None:
-                raise SystemExit(f"robotd exited with status {self.proc.returncode}")
-            with self.client() as c:
-                try:
-                    c.call("status", timeout_s=1.0)
-                    return
-                except RobotTimeout:
-                    continue
-        raise SystemExit("robotd never answered")
-
-    def client(self) -> RobotClient:
-        return RobotClient(load_station_config(self.config, {}), insecure=self.insecure)
+    def __init__(self, root: Path, *, insecure: bool = False) -> None:
+        super().__init__(root, station_settings="timeout_s = 30\n", insecure=insecure, log_mode="a")
 
     def cpu_s(self) -> float:
         """robotd's CPU time so far, all threads (the ZeroMQ I/O thread that encrypts too)."""
         fields = Path(f"/proc/{self.proc.pid}/stat").read_text().rsplit(")", 1)[1].split()
         return (int(fields[11]) + int(fields[12])) / TICK
-
-    def stop(self) -> None:
-        self.proc.send_signal(signal.SIGTERM)
-        try:
-            self.proc.wait(timeout=15)
-        except subprocess.TimeoutExpired:
-            self.proc.kill()
-            self.proc.wait()
-        self.log.close()
 
 
 def make_session(sessions: Path, size_gb: float) -> str:

@@ -1,20 +1,25 @@
-"""Shared test helpers: run the real command-line programs as processes."""
+"""Shared test helpers: run the real command-line programs as processes.
+
+Starting a robotd with fresh keys lives in ``odomlab_testkit.robotd`` (the
+benchmarks and the demo use it too); the simulated sessions the modules share
+come from the session-scoped ``sim_sessions`` factory below.
+"""
 
 from __future__ import annotations
 
-import os
-import signal
 import subprocess
 import sys
 import threading
 import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
-from typing import IO
 
 import pytest
 
-REPO = Path(__file__).resolve().parents[1]
+from odomlab_testkit.robotd import REPO, Robotd, cli_env, free_port, terminate
+from odomlab_testkit.sessions import SimSessions
+
+__all__ = ["REPO", "RobotLink", "cli_env", "free_port", "terminate"]  # used by the test modules
 
 
 def wait_for(pred: Callable[[], bool], timeout: float = 5.0) -> bool:
@@ -63,28 +68,6 @@ def healthy_or_slow(health: str) -> bool:
     )
 
 
-def terminate(proc: subprocess.Popen[str], log: IO[str] | None = None) -> int:
-    """SIGTERM a daemon, SIGKILL it if it does not exit in 15 s; its exit code."""
-    if proc.poll() is None:
-        proc.send_signal(signal.SIGTERM)
-        try:
-            proc.wait(timeout=15)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait()
-    if log is not None:
-        log.close()
-    return proc.returncode
-
-
-def cli_env() -> dict[str, str]:
-    env = dict(os.environ)
-    env["PYTHONPATH"] = str(REPO)
-    env.pop("NOTIFY_SOCKET", None)
-    env.pop("WATCHDOG_USEC", None)
-    return env
-
-
 def robotd(*args: str, timeout: float = 120, **kw: object) -> subprocess.CompletedProcess[str]:
     return subprocess.run(
         [sys.executable, "-m", "robot.cli", *args],
@@ -125,101 +108,8 @@ def nocam_config(tmp_path: Path) -> Path:
     return p
 
 
-def free_port() -> int:
-    import socket
-
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port: int = s.getsockname()[1]
-        return port
-
-
-class RobotLink:
-    """A real robotd process on loopback with fresh keys, and a station config for it."""
-
-    def __init__(self, root: Path, extra_args: tuple[str, ...] = ()) -> None:
-        self.root = root
-        self.state = root / "robot"
-        self.control_port = free_port()
-        self.telemetry_port = free_port()
-        self.key_port = free_port()
-        self.station_keys = root / "station-keys"
-        self.data = root / "data"
-        r = robotd("keys", "init", "--sim", "--state-dir", str(self.state))
-        assert r.returncode == 0, r.stderr
-        r = station("keys", "init", "--keys-dir", str(self.station_keys))
-        assert r.returncode == 0, r.stderr
-        r = robotd(
-            "keys",
-            "authorize",
-            "--sim",
-            "--state-dir",
-            str(self.state),
-            str(self.station_keys / "station.key"),
-        )
-        assert r.returncode == 0, r.stderr
-        self.config = root / "station.toml"
-        self.config.write_text(
-            f'robot = "127.0.0.1"\ncontrol_port = {self.control_port}\n'
-            f"telemetry_port = {self.telemetry_port}\n"
-            f'robot_key = "{self.state / "keys" / "robot.key"}"\n'
-            f'keys_dir = "{self.station_keys}"\ndata_dir = "{self.data}"\n'
-        )
-        self.env = cli_env()
-        self.env["ODOMLAB_STATION_CONFIG"] = str(self.config)
-        self.log = open(root / "robotd.log", "w")  # noqa: SIM115 (closed in stop())
-        self.proc = subprocess.Popen(
-            [
-                sys.executable,
-                "-m",
-                "robot.cli",
-                "run",
-                "--sim",
-                "--state-dir",
-                str(self.state),
-                "--control-port",
-                str(self.control_port),
-                "--telemetry-port",
-                str(self.telemetry_port),
-                "--key-port",
-                str(self.key_port),
-                *extra_args,
-            ],
-            stdout=self.log,
-            stderr=subprocess.STDOUT,
-            text=True,
-            env=cli_env(),
-        )
-        self.wait_ready()
-
-    def station(self, *args: str, timeout: float = 60) -> subprocess.CompletedProcess[str]:
-        return subprocess.run(
-            [sys.executable, "-m", "station.cli", *args],
-            capture_output=True,
-            text=True,
-            timeout=timeout,
-            env=self.env,
-        )
-
-    def client(self, **kw: object) -> object:
-        from station.client import RobotClient
-        from station.config import load_station_config
-
-        return RobotClient(load_station_config(self.config, {}), **kw)  # type: ignore[arg-type]
-
-    def wait_ready(self, timeout: float = 30.0) -> None:
-        import time
-
-        deadline = time.monotonic() + timeout
-        while time.monotonic() < deadline:
-            if self.proc.poll() is not None:
-                raise AssertionError(f"robotd exited: {(self.root / 'robotd.log').read_text()}")
-            if self.station("status", "--json", "--timeout", "1").returncode == 0:
-                return
-        raise AssertionError("robotd never answered")
-
-    def stop(self) -> int:
-        return terminate(self.proc, self.log)
+#: a real robotd on loopback with fresh keys, and a station config for it
+RobotLink = Robotd
 
 
 @pytest.fixture
@@ -239,3 +129,32 @@ def module_link(tmp_path_factory: pytest.TempPathFactory) -> Iterator[RobotLink]
         yield link
     finally:
         link.stop()
+
+
+@pytest.fixture(scope="module")
+def nocam_link(tmp_path_factory: pytest.TempPathFactory) -> Iterator[RobotLink]:
+    """One robotd without the camera (fast) for a whole module."""
+    root = tmp_path_factory.mktemp("nocam-link")
+    cfg = root / "nocam.toml"
+    cfg.write_text('[devices.camera]\nbackend = "none"\n')
+    link = RobotLink(root, ("--config", str(cfg)))
+    try:
+        yield link
+    finally:
+        link.stop()
+
+
+@pytest.fixture(scope="session")
+def sim_sessions(tmp_path_factory: pytest.TempPathFactory) -> SimSessions:
+    """Simulated sessions shared by the modules (of this xdist worker), one per set of options.
+
+    For reading: a test that changes a session copies it first.
+    """
+    return SimSessions(tmp_path_factory.mktemp("sim-sessions"))
+
+
+def need(path: Path) -> Path:
+    """``path``, or skip the test when that real data file is missing."""
+    if not path.exists():
+        pytest.skip(f"real CARMEN log missing: {path} (see ../shared/data/carmen/README.md)")
+    return path

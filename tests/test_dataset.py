@@ -11,25 +11,19 @@ import pyarrow as pa
 import pyarrow.dataset as pads
 import pytest
 
+from odomlab_testkit.sessions import Sim, SimSessions
 from shared.session import read_manifest
 from station.learned.data import load_session_data
 from station.odometry.methods import METHODS
 from station.odometry.source import load_session
-from tests.conftest import robotd, station
+from tests.conftest import station
+from tests.test_process_parallel import SQUARE
 
 
 @pytest.fixture(scope="module")
-def sessions(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
+def sessions(sim_sessions: SimSessions) -> dict[str, Path]:
     """A short session with camera frames, a longer one without (both with LiDAR)."""
-    root = tmp_path_factory.mktemp("sessions")
-    runs = {
-        "cam": ["--duration", "2", "--seed", "4"],
-        "nocam": ["--duration", "8", "--drive", "square", "--no-camera"],
-    }
-    for name, extra in runs.items():
-        r = robotd("simulate", *extra, "--out", str(root / name), "-q")
-        assert r.returncode == 0, r.stderr
-    return {name: root / name for name in runs}
+    return sim_sessions.many({"cam": Sim(2, seed=4), "nocam": SQUARE})
 
 
 def _table(root: Path, name: str) -> pa.Table:

@@ -371,62 +371,68 @@ def pty_station(link: RobotLink) -> Iterator[Callable[..., PtyStation]]:
         p.close()
 
 
-def test_teleop_on_a_pty_drives_stops_on_release_estops_and_quits(
+@pytest.fixture
+def teleop(
     link: RobotLink, pty_station: Callable[..., PtyStation]
-) -> None:
-    client: Any = link.client()
-    with client:
-        st = pty_station()
-        st.wait_for(b"release e-stop")  # the key map is on screen: raw mode is on
-        assert not st.lflag() & (termios.ICANON | termios.ECHO | termios.ISIG)
-        st.wait_for(b"encoders")  # telemetry arrived and is shown
-
-        st.hold(b"i", 1.0)
-        d = _status(client)["drive"]
-        assert d["left"] > 0.2 and d["left"] == pytest.approx(d["right"]), d  # straight ahead
-        released = time.monotonic()
-        assert _wait(lambda: _stopped(_status(client)["drive"]), 2.0), "did not stop on release"
-        # repeat hold (0.2 s) + ramp down from 0.25 m/s at 1.5 m/s² (0.17 s), with slack
-        assert time.monotonic() - released < 0.8
-        d = _status(client)["drive"]
-        assert not d["deadman"] and not d["estop"]  # the station's stop did it
-
-        st.type(b"e")
-        assert _wait(lambda: _status(client)["drive"]["estop"], 2.0), "e did not e-stop"
-        st.wait_for(b"LATCHED")
-        st.hold(b"i", 0.3)
-        assert _stopped(_status(client)["drive"])  # motion keys are ignored while e-stopped
-        # a scripted run refuses an e-stopped robot, before opening its session
-        _one_line_error(link.station("drive", "--pattern", "square", "--record", "x"), 1, "e-stop")
-        assert client.call("session_list") == []
-        st.type(b"g")
-        assert _wait(lambda: not _status(client)["drive"]["estop"], 2.0), "g did not release"
-
-        st.hold(b"w", 0.5)
-        assert _status(client)["drive"]["left"] > 0.2
-        st.type(b"\x03")  # Ctrl-C while driving
-        assert st.proc.wait(timeout=5) == 0
-        d = _status(client)["drive"]
-        assert d["cmd_linear"] == 0.0 and not d["deadman"], d  # stop sent on the way out
-        assert _wait(lambda: _stopped(_status(client)["drive"]), 1.0)
-        assert st.lflag() & termios.ICANON and st.lflag() & termios.ECHO  # terminal restored
-        assert termios.tcgetattr(st.slave) == st.cooked
-
-
-def test_teleop_sigterm_stops_the_robot_and_restores_the_terminal(
-    link: RobotLink, pty_station: Callable[..., PtyStation]
-) -> None:
+) -> Iterator[tuple[Any, PtyStation]]:
+    """A client of the robot and ``station drive`` on a pty, its key map on screen."""
     client: Any = link.client()
     with client:
         st = pty_station()
         st.wait_for(b"release e-stop")
-        st.hold(b"i", 0.5)
-        assert _status(client)["drive"]["left"] > 0.2
-        st.proc.send_signal(signal.SIGTERM)
-        assert st.proc.wait(timeout=5) == 128 + signal.SIGTERM
-        d = _status(client)["drive"]
-        assert d["cmd_linear"] == 0.0 and not d["deadman"], d
-        assert termios.tcgetattr(st.slave) == st.cooked
+        yield client, st
+
+
+def test_teleop_on_a_pty_drives_stops_on_release_estops_and_quits(
+    link: RobotLink, teleop: tuple[Any, PtyStation]
+) -> None:
+    client, st = teleop  # the key map is on screen: raw mode is on
+    assert not st.lflag() & (termios.ICANON | termios.ECHO | termios.ISIG)
+    st.wait_for(b"encoders")  # telemetry arrived and is shown
+
+    st.hold(b"i", 1.0)
+    d = _status(client)["drive"]
+    assert d["left"] > 0.2 and d["left"] == pytest.approx(d["right"]), d  # straight ahead
+    released = time.monotonic()
+    assert _wait(lambda: _stopped(_status(client)["drive"]), 2.0), "did not stop on release"
+    # repeat hold (0.2 s) + ramp down from 0.25 m/s at 1.5 m/s² (0.17 s), with slack
+    assert time.monotonic() - released < 0.8
+    d = _status(client)["drive"]
+    assert not d["deadman"] and not d["estop"]  # the station's stop did it
+
+    st.type(b"e")
+    assert _wait(lambda: _status(client)["drive"]["estop"], 2.0), "e did not e-stop"
+    st.wait_for(b"LATCHED")
+    st.hold(b"i", 0.3)
+    assert _stopped(_status(client)["drive"])  # motion keys are ignored while e-stopped
+    # a scripted run refuses an e-stopped robot, before opening its session
+    _one_line_error(link.station("drive", "--pattern", "square", "--record", "x"), 1, "e-stop")
+    assert client.call("session_list") == []
+    st.type(b"g")
+    assert _wait(lambda: not _status(client)["drive"]["estop"], 2.0), "g did not release"
+
+    st.hold(b"w", 0.5)
+    assert _status(client)["drive"]["left"] > 0.2
+    st.type(b"\x03")  # Ctrl-C while driving
+    assert st.proc.wait(timeout=5) == 0
+    d = _status(client)["drive"]
+    assert d["cmd_linear"] == 0.0 and not d["deadman"], d  # stop sent on the way out
+    assert _wait(lambda: _stopped(_status(client)["drive"]), 1.0)
+    assert st.lflag() & termios.ICANON and st.lflag() & termios.ECHO  # terminal restored
+    assert termios.tcgetattr(st.slave) == st.cooked
+
+
+def test_teleop_sigterm_stops_the_robot_and_restores_the_terminal(
+    teleop: tuple[Any, PtyStation],
+) -> None:
+    client, st = teleop
+    st.hold(b"i", 0.5)
+    assert _status(client)["drive"]["left"] > 0.2
+    st.proc.send_signal(signal.SIGTERM)
+    assert st.proc.wait(timeout=5) == 128 + signal.SIGTERM
+    d = _status(client)["drive"]
+    assert d["cmd_linear"] == 0.0 and not d["deadman"], d
+    assert termios.tcgetattr(st.slave) == st.cooked
 
 
 def _one_line_error(r: subprocess.CompletedProcess[str], code: int, text: str) -> None:
@@ -483,29 +489,24 @@ def test_bad_pattern_script_scale_and_dead_link_are_one_line_errors(tmp_path: Pa
     _one_line_error(runs[4], 3, "connection refused")
 
 
-def test_sigstop_and_sigcont_of_teleop_do_not_resume_motion(
-    link: RobotLink, pty_station: Callable[..., PtyStation]
-) -> None:
-    client: Any = link.client()
-    with client:
-        st = pty_station()
-        st.wait_for(b"release e-stop")
-        st.hold(b"i", 0.6)
-        assert _status(client)["drive"]["left"] > 0.2
-        st.proc.send_signal(signal.SIGSTOP)
-        try:
-            st.hold(b"i", 0.8)  # the key is still held: its repeats queue up in the terminal
-            assert _wait(lambda: _status(client)["drive"]["deadman"], 3.0), "no deadman stop"
-        finally:
-            st.proc.send_signal(signal.SIGCONT)
-        # no operator action after SIGCONT: neither the queued keys nor the old key state move it
-        end = time.monotonic() + 1.5
-        while time.monotonic() < end:
-            d = _status(client)["drive"]
-            assert d["left"] == 0.0 and d["right"] == 0.0, d
-            time.sleep(0.02)
-        st.wait_for(b"paused")
-        st.hold(b"i", 0.6)  # a fresh key press drives again (the station re-arms with a stop)
-        assert _status(client)["drive"]["left"] > 0.1
-        st.type(b"\x03")
-        assert st.proc.wait(timeout=5) == 0
+def test_sigstop_and_sigcont_of_teleop_do_not_resume_motion(teleop: tuple[Any, PtyStation]) -> None:
+    client, st = teleop
+    st.hold(b"i", 0.6)
+    assert _status(client)["drive"]["left"] > 0.2
+    st.proc.send_signal(signal.SIGSTOP)
+    try:
+        st.hold(b"i", 0.8)  # the key is still held: its repeats queue up in the terminal
+        assert _wait(lambda: _status(client)["drive"]["deadman"], 3.0), "no deadman stop"
+    finally:
+        st.proc.send_signal(signal.SIGCONT)
+    # no operator action after SIGCONT: neither the queued keys nor the old key state move it
+    end = time.monotonic() + 1.5
+    while time.monotonic() < end:
+        d = _status(client)["drive"]
+        assert d["left"] == 0.0 and d["right"] == 0.0, d
+        time.sleep(0.02)
+    st.wait_for(b"paused")
+    st.hold(b"i", 0.6)  # a fresh key press drives again (the station re-arms with a stop)
+    assert _status(client)["drive"]["left"] > 0.1
+    st.type(b"\x03")
+    assert st.proc.wait(timeout=5) == 0

@@ -5,13 +5,13 @@ from __future__ import annotations
 import csv
 import json
 import math
-from collections.abc import Iterator
 from pathlib import Path
 
 import cv2
 import numpy as np
 import pytest
 
+from odomlab_testkit.sessions import SimSessions
 from robot.config import load_config
 from robot.devices.sim.camera_model import CameraModel
 from robot.devices.sim.render import OverheadRenderer
@@ -21,15 +21,12 @@ from shared.groundtruth.pose import PoseEstimator, decode_gray
 from shared.session import SessionReader
 from shared.survey import DEFAULT_SURVEY, load_survey, parse_survey
 from station.groundtruth.track import TrackOptions, track
-from tests.conftest import robotd, station
+from tests.conftest import station
 
 
 @pytest.fixture(scope="module")
-def session(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Path]:
-    out = tmp_path_factory.mktemp("gt") / "s"
-    r = robotd("simulate", "--duration", "20", "--out", str(out), "-q", "--seed", "11")
-    assert r.returncode == 0, r.stderr
-    yield out
+def session(sim_sessions: SimSessions) -> Path:
+    return sim_sessions(20, seed=11)  # test_report's too
 
 
 @pytest.fixture(scope="module")

@@ -15,35 +15,18 @@ import socket
 import subprocess
 import sys
 import time
-from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
 import msgspec
 import pytest
-import zmq
 
-from shared.keys import load_secret
+from odomlab_testkit import fake_robot as testkit_fake_robot
+from odomlab_testkit.robotd import fresh_keys
 from shared.protocol import OPS, PROTOCOL_VERSION, request
 from station.client import RobotError, RobotTimeout, RobotUnreachable
 from tests.conftest import REPO, RobotLink, StallProbe, cli_env, free_port, wait_for
 from tests.test_link import RawPeer
-
-
-def _nocam(root: Path) -> tuple[str, ...]:
-    cfg = root / "nocam.toml"
-    cfg.write_text('[devices.camera]\nbackend = "none"\n')
-    return ("--config", str(cfg))
-
-
-@pytest.fixture(scope="module")
-def link(tmp_path_factory: pytest.TempPathFactory) -> Iterator[RobotLink]:
-    root = tmp_path_factory.mktemp("hostile")
-    lk = RobotLink(root, _nocam(root))
-    try:
-        yield lk
-    finally:
-        lk.stop()
 
 
 def _nested(depth: int) -> bytes:
@@ -93,8 +76,8 @@ def _drain(peer: RawPeer, expect: int, timeout: float = 10.0) -> list[dict[str, 
     return out
 
 
-def test_nested_and_fuzzed_requests_leave_status_and_estop_working(link: RobotLink) -> None:
-    peer = RawPeer(link)
+def test_nested_and_fuzzed_requests_leave_status_and_estop_working(nocam_link: RobotLink) -> None:
+    peer = RawPeer(nocam_link)
     try:
         for k in range(10):  # the issue's message: 7 of 10 ended the link for good
             frame = _nested(1000)
@@ -118,7 +101,7 @@ def test_nested_and_fuzzed_requests_leave_status_and_estop_working(link: RobotLi
             assert took <= 0.1 + probe.max_late_s, (batch, took, probe.max_late_s)
         assert "internal" not in codes, codes
         assert codes.get("bad_message", 0) > 100 and codes.get("invalid_args", 0) > 100, codes
-        with link.client() as c:  # type: ignore[attr-defined]
+        with nocam_link.client() as c:  # type: ignore[attr-defined]
             c.call("session_stop") if c.call("status")["session"]["state"] == "recording" else None
             c.call("release")
             c.call("stop")
@@ -135,13 +118,13 @@ def test_nested_and_fuzzed_requests_leave_status_and_estop_working(link: RobotLi
             c.call("stop")
     finally:
         peer.close()
-    assert link.proc.poll() is None
-    log = (link.root / "robotd.log").read_text()
+    assert nocam_link.proc.poll() is None
+    log = (nocam_link.root / "robotd.log").read_text()
     assert "Traceback" not in log, log[-3000:]
 
 
-def test_deadman_stop_needs_a_new_command_sequence(link: RobotLink) -> None:
-    with link.client() as c:  # type: ignore[attr-defined]
+def test_deadman_stop_needs_a_new_command_sequence(nocam_link: RobotLink) -> None:
+    with nocam_link.client() as c:  # type: ignore[attr-defined]
         c.call("release")
         c.call("stop")
         c.call("drive", linear=0.3, angular=0.0)
@@ -155,8 +138,8 @@ def test_deadman_stop_needs_a_new_command_sequence(link: RobotLink) -> None:
         c.call("stop")
 
 
-def test_track_limit_holds_at_every_corner(link: RobotLink) -> None:
-    with link.client() as c:  # type: ignore[attr-defined]
+def test_track_limit_holds_at_every_corner(nocam_link: RobotLink) -> None:
+    with nocam_link.client() as c:  # type: ignore[attr-defined]
         cfg = c.call("config")
         limit = cfg["devices"]["motors"]["max_track_speed"]
         lin, ang = cfg["drive"]["max_linear"], cfg["drive"]["max_angular"]
@@ -175,8 +158,8 @@ def test_track_limit_holds_at_every_corner(link: RobotLink) -> None:
             assert wait_for(lambda: c.call("status")["drive"]["left"] == 0.0, 3.0)
 
 
-def test_revoked_key_is_cut_off_and_malformed_files_are_ignored(link: RobotLink) -> None:
-    lk = link
+def test_revoked_key_is_cut_off_and_malformed_files_are_ignored(nocam_link: RobotLink) -> None:
+    lk = nocam_link
     authorized = lk.state / "authorized_keys"
     (authorized / "broken.key").write_text("this is not a key\n")
     (authorized / "secret.key").write_bytes((lk.station_keys / "station.key_secret").read_bytes())
@@ -223,12 +206,12 @@ def test_revoked_key_is_cut_off_and_malformed_files_are_ignored(link: RobotLink)
     assert wait_for(answers, 20)
 
 
-def test_latched_estop_survives_kill_and_restart(link: RobotLink) -> None:
-    lk = link  # the last test of the module's robotd: it kills and restarts it
+def test_latched_estop_survives_kill_and_restart(nocam_link: RobotLink) -> None:
+    lk = nocam_link  # the last test of the module's robotd: it kills and restarts it
     r = lk.station("estop")
     assert r.returncode == 0 and "E-STOP latched" in r.stdout, r.stderr
     lk.proc.kill()
-    restart(lk)
+    lk.restart()
     with lk.client() as c:  # type: ignore[attr-defined]
         assert c.call("status")["drive"]["estop"] is True
         with pytest.raises(RobotError) as err:
@@ -238,16 +221,6 @@ def test_latched_estop_survives_kill_and_restart(link: RobotLink) -> None:
         assert r.returncode == 0, r.stderr
         assert c.call("drive", linear=0.2, angular=0.0)["estop"] is False
         c.call("stop")
-
-
-def restart(lk: RobotLink) -> None:
-    """Start a (killed) RobotLink's robotd again on the same state dir and ports."""
-    lk.proc.wait()
-    lk.log.close()
-    lk.log = open(lk.root / "robotd.log", "a")  # noqa: SIM115 (closed by stop())
-    lk.proc = subprocess.Popen(lk.proc.args, stdout=lk.log, stderr=subprocess.STDOUT,
-                               text=True, env=cli_env())  # fmt: skip
-    lk.wait_ready()
 
 
 def _limit_fds(n: int) -> None:
@@ -330,38 +303,15 @@ def _start_limited(lk: RobotLink, root: Path, extra: tuple[str, ...], nofile: in
 # -- a fake robot holding the pinned key, against the real station ------------------------
 
 
-class FakeRobot:
-    """A CurveZMQ ROUTER with the robot's key that answers every request with ``reply``."""
+class FakeRobot(testkit_fake_robot.FakeRobot):
+    """A fake robot with the robot's key that answers every request with ``frames``."""
 
     def __init__(self, lk: RobotLink, frames: list[bytes]) -> None:
-        self.ctx = zmq.Context()
-        self.sock = self.ctx.socket(zmq.ROUTER)
-        public, secret = load_secret(lk.state / "keys" / "robot.key_secret")
-        self.sock.curve_server = True
-        self.sock.curve_publickey = public
-        self.sock.curve_secretkey = secret
-        self.sock.setsockopt(zmq.LINGER, 0)
-        self.port = free_port()
-        self.sock.bind(f"tcp://127.0.0.1:{self.port}")
         self.frames = frames
-        self._stop = False
-        import threading
+        super().__init__(lk.state / "keys" / "robot.key_secret")
 
-        self.thread = threading.Thread(target=self._run, daemon=True)
-        self.thread.start()
-
-    def _run(self) -> None:
-        while not self._stop:
-            if self.sock.poll(50):
-                peer, *_ = self.sock.recv_multipart()
-                with contextlib.suppress(zmq.ZMQError):  # the station went away meanwhile
-                    self.sock.send_multipart([peer, *self.frames])
-
-    def close(self) -> None:
-        self._stop = True
-        self.thread.join()
-        self.sock.close(0)
-        self.ctx.term()
+    def answer(self, frames: list[bytes]) -> list[bytes]:
+        return self.frames
 
 
 def test_fake_robot_nested_and_oversized_replies(tmp_path: Path) -> None:
@@ -395,12 +345,8 @@ def test_fake_robot_nested_and_oversized_replies(tmp_path: Path) -> None:
 
 def _keys_only(lk: RobotLink, root: Path) -> None:
     """A RobotLink's keys and station config, with no robotd (the fake robot stands in)."""
-    from tests.conftest import robotd, station
-
-    lk.root, lk.state = root, root / "robot"
-    lk.station_keys, lk.data = root / "station-keys", root / "data"
-    assert robotd("keys", "init", "--sim", "--state-dir", str(lk.state)).returncode == 0
-    assert station("keys", "init", "--keys-dir", str(lk.station_keys)).returncode == 0
+    keys = fresh_keys(root)
+    lk.root, lk.state, lk.station_keys, lk.data = root, keys.state, keys.station_keys, root / "data"
     lk.config = root / "station.toml"
     lk.config.write_text(
         f'robot = "127.0.0.1"\nrobot_key = "{lk.state / "keys" / "robot.key"}"\n'

@@ -7,24 +7,10 @@ import stat
 import subprocess
 import sys
 import time
-from collections.abc import Iterator
 from pathlib import Path
-
-import pytest
 
 from shared.keys import fingerprint, load_public
 from tests.conftest import REPO, RobotLink, StallProbe, robotd, station
-from tests.test_hostile_link import _nocam, restart
-
-
-@pytest.fixture(scope="module")
-def link(tmp_path_factory: pytest.TempPathFactory) -> Iterator[RobotLink]:
-    root = tmp_path_factory.mktemp("keys")
-    lk = RobotLink(root, _nocam(root))
-    try:
-        yield lk
-    finally:
-        lk.stop()
 
 
 def _one_line(r: subprocess.CompletedProcess[str], code: int, text: str) -> None:
@@ -33,70 +19,73 @@ def _one_line(r: subprocess.CompletedProcess[str], code: int, text: str) -> None
     assert "Traceback" not in r.stderr
 
 
-def test_authorize_refuses_secrets_and_names_outside_the_folder(link: RobotLink) -> None:
-    state = ("--sim", "--state-dir", str(link.state))
-    secret = str(link.station_keys / "station.key_secret")
+def test_authorize_refuses_secrets_and_names_outside_the_folder(nocam_link: RobotLink) -> None:
+    state = ("--sim", "--state-dir", str(nocam_link.state))
+    secret = str(nocam_link.station_keys / "station.key_secret")
     _one_line(robotd("keys", "authorize", *state, secret), 2, "SECRET")
-    public = str(link.station_keys / "station.key")
+    public = str(nocam_link.station_keys / "station.key")
     for name in ("../../X", "/tmp/X", ".hidden"):
         _one_line(robotd("keys", "authorize", *state, public, "--name", name), 2, "plain file name")
-    assert not (link.root / "X.key").exists() and not (link.state / "X.key").exists()
+    assert not (nocam_link.root / "X.key").exists() and not (nocam_link.state / "X.key").exists()
     r = robotd("keys", "authorize", *state, public, "--name", "laptop")
     assert r.returncode == 0, r.stderr
-    written = link.state / "authorized_keys" / "laptop.key"
+    written = nocam_link.state / "authorized_keys" / "laptop.key"
     assert load_public(written) == load_public(Path(public)) and "secret" not in written.read_text()
     written.unlink()
 
 
-def test_session_data_and_secrets_are_private(link: RobotLink) -> None:
-    with link.client() as c:  # type: ignore[attr-defined]
+def test_session_data_and_secrets_are_private(nocam_link: RobotLink) -> None:
+    with nocam_link.client() as c:  # type: ignore[attr-defined]
         sid = c.call("session_start", label="private")["id"]
         time.sleep(0.5)
         c.call("session_stop")
-    sessions = link.state / "sessions"
+    sessions = nocam_link.state / "sessions"
     assert stat.S_IMODE(sessions.stat().st_mode) == 0o700
     folder = sessions / sid
     assert stat.S_IMODE(folder.stat().st_mode) == 0o700
     for p in folder.iterdir():
         assert stat.S_IMODE(p.stat().st_mode) & 0o077 == 0, p
-    for p in (link.state / "keys" / "robot.key_secret", link.station_keys / "station.key_secret"):
+    for p in (
+        nocam_link.state / "keys" / "robot.key_secret",
+        nocam_link.station_keys / "station.key_secret",
+    ):
         assert stat.S_IMODE(p.stat().st_mode) == 0o600, p
 
 
-def test_keys_pin_and_doctor(link: RobotLink, tmp_path: Path) -> None:
+def test_keys_pin_and_doctor(nocam_link: RobotLink, tmp_path: Path) -> None:
     pinned = tmp_path / "robot.key"
-    args = ("--robot-key", str(pinned), "--key-port", str(link.key_port))
-    r = link.station("keys", "pin", "127.0.0.1", "--yes", *args)
+    args = ("--robot-key", str(pinned), "--key-port", str(nocam_link.key_port))
+    r = nocam_link.station("keys", "pin", "127.0.0.1", "--yes", *args)
     assert r.returncode == 0, r.stderr
-    robot_key = load_public(link.state / "keys" / "robot.key")
+    robot_key = load_public(nocam_link.state / "keys" / "robot.key")
     assert load_public(pinned) == robot_key and fingerprint(robot_key) in r.stdout
-    assert robotd("keys", "show", "--sim", "--state-dir", str(link.state)).stderr.strip() == (
+    assert robotd("keys", "show", "--sim", "--state-dir", str(nocam_link.state)).stderr.strip() == (
         fingerprint(robot_key)
     )
     other = tmp_path / "other.key"
-    other.write_bytes((link.station_keys / "station.key").read_bytes())  # some other key
-    r = link.station("keys", "pin", "--yes", "--robot-key", str(other), "--key-port",
-                     str(link.key_port))  # fmt: skip
+    other.write_bytes((nocam_link.station_keys / "station.key").read_bytes())  # some other key
+    r = nocam_link.station("keys", "pin", "--yes", "--robot-key", str(other), "--key-port",
+                     str(nocam_link.key_port))  # fmt: skip
     _one_line(r, 2, "DIFFERENT robot key")
-    r = link.station("doctor", *args)
+    r = nocam_link.station("doctor", *args)
     assert r.returncode == 0 and "FAIL" not in r.stdout, r.stdout + r.stderr
     # a station the robot does not know: doctor says to authorize it
     keys = tmp_path / "stranger"
     assert station("keys", "init", "--keys-dir", str(keys)).returncode == 0
-    r = link.station("doctor", *args, "--keys-dir", str(keys))
+    r = nocam_link.station("doctor", *args, "--keys-dir", str(keys))
     assert r.returncode == 1 and "robotd keys authorize" in r.stdout, r.stdout
 
 
-def test_status_watch_says_link_lost_and_reconnects(link: RobotLink) -> None:
+def test_status_watch_says_link_lost_and_reconnects(nocam_link: RobotLink) -> None:
     proc = subprocess.Popen(
         [sys.executable, "-m", "station.cli", "status", "--watch", "--json"],
-        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=link.env, cwd=REPO,
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=nocam_link.env, cwd=REPO,
     )  # fmt: skip
     assert proc.stdout is not None
     try:
         assert "session" in json.loads(proc.stdout.readline())
         with StallProbe() as probe:
-            link.proc.kill()
+            nocam_link.proc.kill()
             killed = time.monotonic()
             while True:
                 line = json.loads(proc.stdout.readline())
@@ -105,7 +94,7 @@ def test_status_watch_says_link_lost_and_reconnects(link: RobotLink) -> None:
             said = time.monotonic() - killed
         # one second without telemetry, plus the last period, plus this VM's measured stalls
         assert said <= 1.0 + 0.1 + probe.max_late_s + 0.5, (said, probe.max_late_s)
-        restart(link)
+        nocam_link.restart()
         assert "session" in json.loads(proc.stdout.readline())  # reconnected by itself
     finally:
         proc.kill()

@@ -18,6 +18,7 @@ torch = pytest.importorskip(
     "torch", reason="PyTorch is not installed (pip install 'odomlab[learned]'; make test has it)"
 )
 
+from odomlab_testkit.sessions import Sim, SimSessions  # noqa: E402
 from shared.session import SessionReader  # noqa: E402
 from shared.trajectory import Trajectory  # noqa: E402
 from station.learned import (  # noqa: E402
@@ -39,31 +40,15 @@ from station.learned import (  # noqa: E402
     train,
 )
 from station.learned.model import input_names, state_inputs, to_target, to_world  # noqa: E402
-from tests.conftest import robotd, station  # noqa: E402
+from tests.conftest import station  # noqa: E402
 
 CFG = TrainConfig(epochs=200, batch_size=256, threads=1, seed=0)
 
 
 @pytest.fixture(scope="module")
-def sessions(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
-    root = tmp_path_factory.mktemp("learned")
-    out = {}
-    for name, seed, duration in (("train_a", 11, 60), ("train_b", 12, 60), ("test", 13, 150)):
-        folder = root / name
-        r = robotd(
-            "simulate",
-            "--duration",
-            str(duration),
-            "--no-camera",
-            "--seed",
-            str(seed),
-            "--out",
-            str(folder),
-            "-q",
-        )
-        assert r.returncode == 0, r.stderr
-        out[name] = folder
-    return out
+def sessions(sim_sessions: SimSessions) -> dict[str, Path]:
+    runs = (("train_a", 11, 60), ("train_b", 12, 60), ("test", 13, 150))
+    return sim_sessions.many({name: Sim(t, camera=False, seed=seed) for name, seed, t in runs})
 
 
 @pytest.fixture(scope="module")
@@ -364,7 +349,8 @@ def test_ground_truth_from_a_tum_file_or_a_camera_csv(
     samples = build_samples([from_csv], "rotary", "paper")
     assert not set(range(100, 112)) & set(samples.seq.tolist())  # k, k-1, k-2 all need a pose
     assert len(samples) == len(d) - 2 - 12
-    # --gt: a relative path is looked up inside each session folder
+    # --gt: a relative path is looked up inside each session folder (these sessions are this
+    # module's alone: sim_sessions shares them with no other)
     for name in ("train_a", "train_b"):
         (sessions[name] / "gt-test.tum").write_text(tum.read_text())
     a, b = resolve_gt([sessions["train_a"], sessions["train_b"]], ["gt-test.tum"])

@@ -13,16 +13,11 @@ from station.lidar.carmen import CarmenFormatError, read_carmen, scan_times_ns
 from station.lidar.geometry import arena_walls, raycast
 from station.lidar.icp import Target, icp, se2_matrix, se2_params, transform
 from station.lidar.odometry import odom_lookup, relative, voxel_means
+from tests.conftest import need
 
 CARMEN = Path(__file__).resolve().parents[2] / "shared" / "data" / "carmen"
 ACES = CARMEN / "aces-corrected.log.gz"
 CSAIL = CARMEN / "csail-corrected.log.gz"
-
-
-def need(path: Path) -> Path:
-    if not path.exists():
-        pytest.skip(f"real CARMEN log missing: {path} (see ../shared/data/carmen/README.md)")
-    return path
 
 
 @pytest.mark.parametrize(("path", "scans", "beams"), [(ACES, 440, 180), (CSAIL, 406, 361)])

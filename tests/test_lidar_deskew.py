@@ -10,11 +10,11 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable
-from pathlib import Path
 
 import numpy as np
 import pytest
 
+from odomlab_testkit.sessions import SimSessions
 from shared.trajectory import Trajectory
 from station.evaluation import evaluate
 from station.lidar.deskew import GyroHeading, advance, deskew, deskew_along, sweep_poses, twist
@@ -28,7 +28,6 @@ from station.lidar.odometry import (
 )
 from station.lidar.scans import Scan2D, session_scans
 from station.odometry.source import load_session
-from tests.conftest import robotd
 
 WALLS = arena_walls(3.0, 1.5)  # the simulator's arena
 BEAMS = 360
@@ -216,13 +215,9 @@ def test_icp_odometry_survives_fast_spins() -> None:
     assert raw_final > 5.0
 
 
-def test_deskew_fixes_icp_odometry_on_a_simulated_session(tmp_path: Path) -> None:
+def test_deskew_fixes_icp_odometry_on_a_simulated_session(sim_sessions: SimSessions) -> None:
     """30 s of the random operator (turns at the 1.7 rad/s the tracks reach), with slip."""
-    out = tmp_path / "s"
-    r = robotd(
-        "simulate", "--duration", "30", "--no-camera", "--seed", "4", "--out", str(out), "-q"
-    )
-    assert r.returncode == 0, r.stderr
+    out = sim_sessions(30, camera=False, seed=4)  # test_lidar_map's session
     data = load_session(out)
     scans = session_scans(out)
     assert scans and all(s.timed for s in scans)

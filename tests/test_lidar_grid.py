@@ -17,15 +17,10 @@ from station.lidar.grid import (
     save_png,
 )
 from station.lidar.scans import Scan2D
+from tests.conftest import need
 
 CARMEN = Path(__file__).resolve().parents[2] / "shared" / "data" / "carmen"
 ACES = CARMEN / "aces-corrected.log.gz"
-
-
-def need(path: Path) -> Path:
-    if not path.exists():
-        pytest.skip(f"real CARMEN log missing: {path} (see ../shared/data/carmen/README.md)")
-    return path
 
 
 @pytest.fixture(scope="module")

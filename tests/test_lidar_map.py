@@ -6,16 +6,17 @@ from pathlib import Path
 
 import pytest
 
+from odomlab_testkit.sessions import SimSessions
 from station.lidar.grid import load_map_server, map_agreement
-from tests.conftest import robotd, station
+from tests.conftest import station
 
 ACES = Path(__file__).resolve().parents[2] / "shared" / "data" / "carmen" / "aces-corrected.log.gz"
 
 
-def test_map_of_a_simulated_session_from_truth_and_from_odometry(tmp_path: Path) -> None:
-    session = tmp_path / "s"
-    r = robotd("simulate", "--duration", "20", "--no-camera", "--out", str(session), "-q")
-    assert r.returncode == 0, r.stderr
+def test_map_of_a_simulated_session_from_truth_and_from_odometry(
+    tmp_path: Path, sim_sessions: SimSessions
+) -> None:
+    session = sim_sessions(30, camera=False, seed=4)  # test_lidar_deskew's session
     truth_map, odo_map = tmp_path / "truth", tmp_path / "rotary"
     r = station("map", str(session), "-o", str(truth_map))
     assert r.returncode == 0, r.stderr

@@ -21,6 +21,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from odomlab_testkit.sessions import Sim, SimSessions
 from shared.session import read_manifest
 from shared.trajectory import Trajectory, read_tum
 from station.lidar import icp as icp_module
@@ -32,7 +33,7 @@ from station.odometry.errors import errors
 from station.odometry.lidar_methods import ICP_DEFAULTS, ICP_METHODS, MODES
 from station.odometry.source import OdometryInput
 from station.odometry.tracks import OdometryWarning
-from tests.conftest import robotd_popen, station
+from tests.conftest import need, station
 
 CARMEN = Path(__file__).resolve().parents[2] / "shared" / "data" / "carmen"
 ACES = CARMEN / "aces-corrected.log.gz"
@@ -56,39 +57,16 @@ CONFIGS = {
 }
 
 
-def need(path: Path) -> Path:
-    if not path.exists():
-        pytest.skip(f"real CARMEN log missing: {path} (see ../shared/data/carmen/README.md)")
-    return path
+#: the loop (with LiDAR) and a short one without: also test_report's maps sessions
+LOOP_SESSIONS = {
+    name: Sim(25.0 if name == "loop" else 5.0, camera=False, script=tuple(LOOP), config=config)
+    for name, config in CONFIGS.items()
+}
 
 
 @pytest.fixture(scope="module")
-def sessions(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
-    root = tmp_path_factory.mktemp("lidar_methods")
-    script = root / "loop.drive.toml"
-    script.write_text(
-        "".join(f"[[segments]]\nlinear = {v}\nangular = {w}\nduration = {d}\n" for v, w, d in LOOP)
-    )
-    procs: dict[str, subprocess.Popen[str]] = {}
-    for name, config in CONFIGS.items():
-        (root / f"{name}.toml").write_text(config)
-        procs[name] = robotd_popen(
-            "simulate",
-            "--duration",
-            "25" if name == "loop" else "5",
-            "--no-camera",
-            "--quiet",
-            "--config",
-            str(root / f"{name}.toml"),
-            "--drive-script",
-            str(script),
-            "--out",
-            str(root / name),
-        )
-    for name, p in procs.items():
-        _, err = p.communicate(timeout=120)
-        assert p.returncode == 0, f"{name}: {err}"
-    return {name: root / name for name in CONFIGS}
+def sessions(sim_sessions: SimSessions) -> dict[str, Path]:
+    return sim_sessions.many(LOOP_SESSIONS)
 
 
 @pytest.fixture(scope="module")
@@ -173,8 +151,9 @@ def test_icp_and_generalized_follow_the_true_path(loop: OdometryInput) -> None:
 
 def test_lidar_methods_refuse_a_session_without_scans(sessions: dict[str, Path]) -> None:
     d = load_source(sessions["nolidar"])
+    folder = sessions["nolidar"].name  # the message names the session
     for name in ("icp", "generalized"):
-        with pytest.raises(OdometryError, match=r"nolidar: .* needs LiDAR scans, the source has"):
+        with pytest.raises(OdometryError, match=rf"{folder}: .* needs LiDAR scans, the source has"):
             METHODS[name].run(d)
 
 

@@ -18,20 +18,20 @@ at once, in parallel processes, once per module). Two robots:
 from __future__ import annotations
 
 import math
-import subprocess
 from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 import pytest
 
+from odomlab_testkit.sessions import Sim, SimSessions
 from shared.session import read_manifest
 from shared.trajectory import Trajectory, read_tum, write_tum
 from station.odometry import METHODS, load_source
 from station.odometry.calibrated import fit
 from station.odometry.errors import anchored, errors
 from station.odometry.source import OdometryInput
-from tests.conftest import robotd_popen, station
+from tests.conftest import station
 
 ROTARY_Q = 2 * math.pi * 0.03 / 80
 OPTICAL_Q = 2 * math.pi * 0.03 / 40
@@ -82,38 +82,14 @@ SESSIONS = {
 }
 
 
-def _script(segments: list[tuple[float, float, float]]) -> str:
-    # a script ends in a standstill: when it just stops, the robot drives on until the deadman
-    return "".join(
-        f"[[segments]]\nlinear = {v}\nangular = {w}\nduration = {d}\n"
-        for v, w, d in [*segments, STILL]
-    )
-
-
 @pytest.fixture(scope="module")
-def sessions(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
-    root = tmp_path_factory.mktemp("odometry")
-    procs: dict[str, subprocess.Popen[str]] = {}
-    for name, (config, segments, duration) in SESSIONS.items():
-        (root / f"{name}.toml").write_text(config)
-        (root / f"{name}.drive.toml").write_text(_script(segments))
-        procs[name] = robotd_popen(
-            "simulate",
-            "--duration",
-            str(duration),
-            "--no-camera",
-            "--quiet",
-            "--config",
-            str(root / f"{name}.toml"),
-            "--drive-script",
-            str(root / f"{name}.drive.toml"),
-            "--out",
-            str(root / name),
-        )
-    for name, p in procs.items():
-        _, err = p.communicate(timeout=120)
-        assert p.returncode == 0, f"{name}: {err}"
-    return {name: root / name for name in SESSIONS}
+def sessions(sim_sessions: SimSessions) -> dict[str, Path]:
+    # a script ends in a standstill: when it just stops, the robot drives on until the deadman
+    sims = {
+        name: Sim(duration, camera=False, script=(*segments, STILL), config=config)
+        for name, (config, segments, duration) in SESSIONS.items()
+    }
+    return sim_sessions.many(sims)
 
 
 @pytest.fixture(scope="module")

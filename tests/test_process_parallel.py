@@ -8,26 +8,25 @@ from pathlib import Path
 
 import pytest
 
-from tests.conftest import robotd, station
+from odomlab_testkit.sessions import Sim, SimSessions
+from tests.conftest import station
 
 # the calibrated kinematics wait for the fit, icp and generalized share one task; few
 # methods, as the figures (not the tasks) take most of a short run's time
 METHODS = ["rotary", "calibrated", "icp", "generalized"]
+#: one of the runs; test_dataset's session without the camera too
+SQUARE = Sim(10, camera=False, seed=1, drive="square")
 
 
 @pytest.fixture(scope="module")
-def sessions(tmp_path_factory: pytest.TempPathFactory) -> list[Path]:
+def sessions(sim_sessions: SimSessions) -> list[Path]:
     """A calibration session and two short ones, with LiDAR, without the camera (fast)."""
-    root = tmp_path_factory.mktemp("sessions")
-    runs = [("cal", ["--drive", "umbmark_ccw", "--duration", "10"])]
-    runs += [
-        (f"run{seed}", ["--drive", drive, "--seed", str(seed), "--duration", "10"])
-        for seed, drive in ((1, "square"), (2, "figure8"))
-    ]
-    for name, extra in runs:
-        r = robotd("simulate", "--no-camera", *extra, "--out", str(root / name), "-q")
-        assert r.returncode == 0, r.stderr
-    return [root / name for name, _ in runs]
+    runs = {
+        "cal": Sim(10, camera=False, drive="umbmark_ccw"),
+        "run1": SQUARE,
+        "run2": Sim(10, camera=False, seed=2, drive="figure8"),
+    }
+    return list(sim_sessions.many(runs).values())
 
 
 def _outputs(out: Path) -> dict[str, bytes]:

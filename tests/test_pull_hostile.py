@@ -14,17 +14,16 @@ import json
 import shutil
 import subprocess
 import sys
-import threading
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
 import msgspec
 import pytest
-import zmq
 
+from odomlab_testkit import fake_robot as testkit_fake_robot
 from shared import archive
-from shared.keys import init_keys, load_secret
+from shared.keys import init_keys
 from shared.protocol import ArchiveInfo, decode_request, error_reply, ok_reply
 from shared.session import read_manifest, write_manifest
 from station.cli import main as station_main
@@ -44,28 +43,17 @@ HOSTILE: list[Any] = [
 ]
 
 
-class FakeRobot:
-    """A ROUTER with the robot's key: lists ``rows``, serves ``layouts`` like robotd."""
+class FakeRobot(testkit_fake_robot.FakeRobot):
+    """A fake robot with the robot's key: lists ``rows``, serves ``layouts`` like robotd."""
 
     def __init__(self, secret_file: Path, rows: list[dict[str, Any]], folder: Path) -> None:
-        public, secret = load_secret(secret_file)
-        self.ctx = zmq.Context()
-        self.sock = self.ctx.socket(zmq.ROUTER)
-        self.sock.curve_server = True
-        self.sock.curve_publickey = public
-        self.sock.curve_secretkey = secret
-        self.sock.setsockopt(zmq.LINGER, 0)
-        self.port = free_port()
-        self.sock.bind(f"tcp://127.0.0.1:{self.port}")
         self.rows = rows
         self.layout = archive.archive_layout(folder)
         self.digest = archive.archive_sha256(self.layout, cache=False)
         self.asked: list[tuple[str, Any]] = []  # (op, args["id"]) of every request
-        self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._serve, daemon=True)
-        self._thread.start()
+        super().__init__(secret_file)
 
-    def _answer(self, op: str, args: dict[str, Any]) -> tuple[bytes, list[bytes]]:
+    def _result(self, op: str, args: dict[str, Any]) -> tuple[bytes, list[bytes]]:
         if op == "session_list":
             return msgspec.msgpack.encode(self.rows), []
         sid = args.get("id")
@@ -77,25 +65,14 @@ class FakeRobot:
             return msgspec.msgpack.encode({"offset": args["offset"], "length": len(data)}), [data]
         return b"", []
 
-    def _serve(self) -> None:
-        while not self._stop.is_set():
-            if not self.sock.poll(50):
-                continue
-            ident, frame = self.sock.recv_multipart()
-            req = decode_request(frame)
-            self.asked.append((req.op, req.args.get("id")))
-            result, extra = self._answer(req.op, req.args)
-            if not result:
-                self.sock.send_multipart([ident, error_reply(req.id, "unknown_op", req.op)])
-                continue
-            reply = ok_reply(req.id, msgspec.msgpack.decode(result))
-            self.sock.send_multipart([ident, reply, *extra])
-
-    def close(self) -> None:
-        self._stop.set()
-        self._thread.join()
-        self.sock.close(0)
-        self.ctx.term()
+    def answer(self, frames: list[bytes]) -> list[bytes]:
+        (frame,) = frames
+        req = decode_request(frame)
+        self.asked.append((req.op, req.args.get("id")))
+        result, extra = self._result(req.op, req.args)
+        if not result:
+            return [error_reply(req.id, "unknown_op", req.op)]
+        return [ok_reply(req.id, msgspec.msgpack.decode(result)), *extra]
 
 
 def _row(sid: Any) -> dict[str, Any]:

@@ -11,29 +11,16 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from odomlab_testkit.sessions import SimSessions
 from shared.session import read_manifest
 from station.odometry.methods import METHODS
-from tests.conftest import robotd, station
-from tests.test_lidar_methods import CONFIGS, LOOP
+from tests.conftest import station
+from tests.test_lidar_methods import LOOP_SESSIONS
 
 
-def test_process_two_sessions_builds_the_report(tmp_path: Path) -> None:
-    cal = tmp_path / "calibration"
-    run = tmp_path / "run"
-    r = robotd(
-        "simulate",
-        "--duration",
-        "25",
-        "--no-camera",
-        "--drive",
-        "umbmark_ccw",
-        "--out",
-        str(cal),
-        "-q",
-    )
-    assert r.returncode == 0, r.stderr
-    r = robotd("simulate", "--duration", "15", "--seed", "5", "--out", str(run), "-q")
-    assert r.returncode == 0, r.stderr
+def test_process_two_sessions_builds_the_report(tmp_path: Path, sim_sessions: SimSessions) -> None:
+    cal = sim_sessions(25, camera=False, drive="umbmark_ccw")
+    run = sim_sessions(20, seed=11)  # test_groundtruth's session
     out = tmp_path / "report"
     p = station("process", str(cal), str(run), "-o", str(out), timeout=300)
     assert p.returncode == 0, p.stderr
@@ -46,7 +33,7 @@ def test_process_two_sessions_builds_the_report(tmp_path: Path) -> None:
     for name, m in session["methods"].items():
         assert math.isfinite(m["ate_rmse_m"]) and m["ate_rmse_m"] > 0, name
         assert m["origin"]["matched"] >= 140, name
-        assert (out / "run" / f"{name.replace('+', '_')}.tum").exists()
+        assert (out / run.name / f"{name.replace('+', '_')}.tum").exists()
     # gyro heading beats kinematics with the physical track width on a slipping tracked robot
     assert (
         session["methods"]["rotary+gyro"]["ate_rmse_m"] < session["methods"]["rotary"]["ate_rmse_m"]
@@ -70,30 +57,11 @@ def test_process_two_sessions_builds_the_report(tmp_path: Path) -> None:
         assert f"<td>{name}{' <b>(best ATE)</b>' if name == best else ''}</td>" in html
 
 
-def test_process_draws_and_scores_maps_of_a_session_with_lidar(tmp_path: Path) -> None:
+def test_process_draws_and_scores_maps_of_a_session_with_lidar(
+    tmp_path: Path, sim_sessions: SimSessions
+) -> None:
     """Maps from the ground truth and every method, scored against the ground truth's."""
-    script = tmp_path / "loop.drive.toml"
-    script.write_text(
-        "".join(f"[[segments]]\nlinear = {v}\nangular = {w}\nduration = {d}\n" for v, w, d in LOOP)
-    )
-    folders = {}
-    for name, duration in (("loop", "25"), ("nolidar", "5")):
-        (tmp_path / f"{name}.toml").write_text(CONFIGS[name])
-        folders[name] = tmp_path / name
-        r = robotd(
-            "simulate",
-            "--duration",
-            duration,
-            "--no-camera",
-            "--config",
-            str(tmp_path / f"{name}.toml"),
-            "--drive-script",
-            str(script),
-            "--out",
-            str(folders[name]),
-            "-q",
-        )
-        assert r.returncode == 0, r.stderr
+    folders = sim_sessions.many(LOOP_SESSIONS)  # test_lidar_methods' sessions
     out = tmp_path / "report"
     p = station("process", str(folders["loop"]), "-o", str(out), timeout=300)
     assert p.returncode == 0, p.stderr

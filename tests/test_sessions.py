@@ -13,6 +13,7 @@ from pathlib import Path
 
 import pytest
 
+from odomlab_testkit.sessions import SimSessions
 from shared import recordlog
 from shared.session import SessionReader, read_manifest
 from tests.conftest import cli_env, robotd, robotd_popen, station
@@ -25,14 +26,10 @@ def _inspect(folder: Path) -> dict[str, object]:
     return info
 
 
-def test_simulated_30s_session_has_every_sensor_in_every_record(tmp_path: Path) -> None:
-    out = tmp_path / "s30"
-    r = robotd(
-        "simulate", "--duration", "30", "--rate", "10", "--out", str(out), "-q", "--seed", "3"
-    )
-    assert r.returncode == 0, r.stderr
+def test_simulated_20s_session_has_every_sensor_in_every_record(sim_sessions: SimSessions) -> None:
+    out = sim_sessions(20, seed=11)  # test_groundtruth's (the config's 10 Hz records)
     info = _inspect(out)
-    assert abs(int(info["records"]) - 300) <= 1  # type: ignore[call-overload]
+    assert abs(int(info["records"]) - 200) <= 1  # type: ignore[call-overload]
     assert info["times_strictly_increasing"] is True
     assert info["late_ticks"] == 0 and info["recovered"] is False
     records = SessionReader(out).records()
@@ -43,7 +40,7 @@ def test_simulated_30s_session_has_every_sensor_in_every_record(tmp_path: Path) 
         if rec.seq > 0:  # the first record holds everything since the session started
             assert len(rec.raw_imu.t_ns) // 8 == 20  # 200 Hz IMU, 10 Hz records
         assert rec.t_ns == rec.camera.t_ns
-    assert sum(len(rec.lidar) for rec in records) >= 200  # 7 Hz over 30 s
+    assert sum(len(rec.lidar) for rec in records) >= 130  # 7 Hz over 20 s
     truth = SessionReader(out).sim_truth()
     assert truth is not None and len(truth.seq) == len(records)
     assert list(truth.t_ns) == [rec.t_ns for rec in records]

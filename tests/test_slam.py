@@ -9,7 +9,6 @@ import math
 from pathlib import Path
 
 import numpy as np
-import pytest
 
 from shared.occupancy_map import raycast_occupied
 from shared.trajectory import Trajectory
@@ -19,15 +18,10 @@ from station.lidar.odometry import icp_odometry, relative
 from station.lidar.scans import Scan2D
 from station.slam.graph import LoopClosure, graph_slam
 from station.slam.run import run_slam
+from tests.conftest import need
 
 CARMEN = Path(__file__).resolve().parents[2] / "shared" / "data" / "carmen"
 OREBRO = CARMEN / "orebro-corrected.log.gz"
-
-
-def need(path: Path) -> Path:
-    if not path.exists():
-        pytest.skip(f"real CARMEN log missing: {path} (see ../shared/data/carmen/README.md)")
-    return path
 
 
 def _pair_errors(ref: np.ndarray, est: np.ndarray) -> np.ndarray:
