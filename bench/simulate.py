@@ -103,8 +103,8 @@ def compare(
     best: dict[str, tuple[float, float]] = {k: (np.inf, np.inf) for k in trees}
     outs = {}
     for i in range(repeats):  # alternately, so that both see the same load
-        for name, code in trees.items():
-            outs[name] = tmp / f"run-{len(outs)}-{i}"
+        for j, (name, code) in enumerate(trees.items()):
+            outs[name] = tmp / f"run-{j}-{i}"
             wall, cpu = run(code, seconds, outs[name])
             best[name] = (min(best[name][0], wall), min(best[name][1], cpu))
     this, base = outs.values()
