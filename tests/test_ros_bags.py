@@ -9,10 +9,12 @@ gives the native session's ground truth and odometry.
 from __future__ import annotations
 
 import csv
+import dataclasses
 import json
 import math
 import subprocess
 import sys
+import warnings
 from collections import defaultdict
 from pathlib import Path
 
@@ -28,8 +30,10 @@ from shared.session import SessionReader
 from shared.trajectory import read_tum
 from station.interop import messages as m
 from station.interop.timebase import Timebase
+from station.odometry import calibrated
 from station.odometry.methods import METHODS
 from station.odometry.source import load_session
+from station.odometry.tracks import OdometryWarning
 from tests.conftest import cli_env, robotd, station
 
 PROCESSED = ("rotary", "rotary+gyro")  # cheap ones: the bag's content is what is tested
@@ -161,6 +165,10 @@ def test_bag_reads_back_with_rosbags_and_mcap(native: dict[str, Path]) -> None:
     got_a = sm.angle_min + sm.angle_increment * np.arange(len(ranges))
     assert np.allclose(got_a, angles, atol=1e-5)
     assert np.isinf(want).any()  # the scan has a dropout to check
+    # read as the import reads it: the recorded float32 angles and ranges, exactly
+    back_a, back_r = m.scan_arrays(sm)
+    assert np.array_equal(back_a.astype(np.float32), angles.astype(np.float32))
+    assert np.array_equal(back_r, ranges)
 
     # the mcap reader (no rosbags): the same counts and times, the same JPEG bytes
     per_topic: dict[str, list[int]] = defaultdict(list)
@@ -255,6 +263,18 @@ def test_export_refuses_bad_input_in_one_line(native: dict[str, Path], tmp_path:
     p = station("export", str(session), "-o", str(tmp_path / "y"), "--results", str(bad))
     assert p.returncode == 2 and "results.json: not valid JSON" in p.stderr
     assert not list(tmp_path.glob(".y*")) and not (tmp_path / "y").exists()
+
+
+def test_beam_step_takes_back_a_full_revolution_only() -> None:
+    n = 360
+    full = 2 * math.pi / n
+    for inc in (np.float32(full), np.float32(2 * np.float32(math.pi) / np.float32(n))):
+        assert m.beam_step(float(inc), n) == full  # a float32 field, or a float32 driver's
+    partial = float(np.float32(math.radians(270) / (n - 1)))  # a 270 degree scanner
+    assert m.beam_step(partial, n) == partial
+    off = float(np.float32(full * (1 + 1e-5)))  # 360 beams over a little more than a turn
+    assert m.beam_step(off, n) == off
+    assert m.beam_step(0.0, 1) == 0.0 and m.beam_step(0.5, 0) == 0.5
 
 
 def _write_foreign_bag(session: Path, bag: Path) -> None:
@@ -369,20 +389,30 @@ def test_a_foreign_bag_imports_into_the_same_results(native: dict[str, Path]) ->
     assert len(a) == len(b) == len(SessionReader(session).records())
     assert np.array_equal(a.t_ns, b.t_ns)
     assert np.hypot(a.x - b.x, a.y - b.y).max() < 1e-3
-    # odometry: every method that does not match scans (ICP, which does, moves by a few mm:
-    # a LaserScan's angles are float32 from angle_min + i * angle_increment)
+    # odometry: every method, as station odometry SESSION --method NAME runs it (in this process:
+    # quicker); calibrated fitted to each session's own camera ground truth, as
+    # station odometry --calibration-gt does
     native_in, imported_in = load_session(session), load_session(out)
-    for method in ("rotary", "optical", "imu", "rotary+gyro", "ekf"):
-        # what station odometry SESSION --method NAME runs, in this process (it is quicker)
-        meth = METHODS[method]
-        assert meth.params_for(native_in) == meth.params_for(imported_in), method
-        a = meth.run(native_in, meth.params_for(native_in))
-        b = meth.run(imported_in, meth.params_for(imported_in))
-        assert np.array_equal(a.t_ns, b.t_ns), method
-        assert np.hypot(a.x - b.x, a.y - b.y).max() < 1e-3, method
+    fits = [
+        calibrated.fit(d, t, METHODS["calibrated"].params_for(d), "ground truth").params
+        for d, t in ((native_in, a), (imported_in, b))
+    ]
+    assert dataclasses.replace(fits[0], calibrated_from="") == dataclasses.replace(
+        fits[1], calibrated_from=""
+    )
+    for method, meth in METHODS.items():
+        pa, pb = meth.params_for(native_in), meth.params_for(imported_in)
+        assert pa == pb, method
+        if method == "calibrated":
+            pa, pb = fits
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", OdometryWarning)  # a short run: no standstill
+            ta, tb = meth.run(native_in, pa), meth.run(imported_in, pb)
+        assert np.array_equal(ta.t_ns, tb.t_ns), method
+        assert np.hypot(ta.x - tb.x, ta.y - tb.y).max() < 1e-3, method
         # the heading but at the last record: the robot interpolated its last reading with a
         # sample captured after the last frame, which the recording (and so the bag) ends before
-        dth = np.remainder(a.theta - b.theta + math.pi, math.tau) - math.pi
+        dth = np.remainder(ta.theta - tb.theta + math.pi, math.tau) - math.pi
         assert np.abs(dth[:-1]).max() < 1e-3, method
 
 

@@ -127,7 +127,8 @@ def laser_scan(
     The stamp is the first beam's time and ``time_increment`` the time between
     beams, so a de-skewing consumer can put every beam back at its own time.
     The angles are taken as evenly spaced from the first to the last (exact
-    for the simulated LiDAR; an RPLIDAR's are within a fraction of a step).
+    for the simulated LiDAR, which :func:`scan_arrays` gives back to the
+    float32 step; an RPLIDAR's are within a fraction of a step).
     """
     n = len(ranges)
     a = np.unwrap(np.asarray(angles, dtype=np.float64))
@@ -149,10 +150,26 @@ def laser_scan(
     )
 
 
+def beam_step(increment: float, n: int) -> float:
+    """The angle between beams: ``2 pi / n`` when the float32 field is that, rounded.
+
+    A LaserScan's ``angle_increment`` is float32: for a full revolution of n
+    beams (the simulated LiDAR's ``i * 2 pi / n``, a spinning driver's) it is
+    off by up to half a float32 step, which over the beams moves the last
+    one by ~3e-7 rad, one float32 step of an angle near 2 pi. ICP chains
+    (scan-to-map) turn such a change into mm (measured in #15), so the exact
+    value is taken back when the field is within two float32 steps of it.
+    """
+    full = 2 * math.pi / n if n > 0 else 0.0
+    if n > 1 and abs(increment - full) <= 2 * float(np.spacing(np.float32(full))):
+        return full
+    return float(increment)
+
+
 def scan_arrays(msg: Any) -> tuple[FloatArray, FloatArray]:
     """(angles, ranges) of a LaserScan in odomlab's convention (no return = 0)."""
     r = np.asarray(msg.ranges, dtype=np.float64).copy()
-    a = msg.angle_min + msg.angle_increment * np.arange(len(r))
+    a = msg.angle_min + beam_step(msg.angle_increment, len(r)) * np.arange(len(r))
     r[~np.isfinite(r) | (r < msg.range_min) | (r > msg.range_max)] = 0.0
     return np.asarray(np.mod(a, 2 * math.pi), dtype=np.float64), r
 
