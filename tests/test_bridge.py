@@ -11,13 +11,17 @@ import json
 import struct
 import subprocess
 import sys
+import threading
 import time
 from typing import Any
 
+import numpy as np
 from websockets.sync.client import ClientConnection, connect
 
+from station.bridge.clock import measure
 from station.bridge.command import LAYOUT
 from station.bridge.server import TOPICS
+from station.client import RobotError
 from station.interop import messages as m
 from tests.conftest import RobotLink, StallProbe, terminate
 
@@ -56,6 +60,50 @@ def _first_message(ws: ClientConnection, sub_id: int, timeout: float = 15.0) -> 
     raise AssertionError(f"no message on subscription {sub_id}")
 
 
+def _messages(ws: ClientConnection, sub_id: int, seconds: float) -> list[tuple[int, bytes]]:
+    """(log time, payload) of every message on ``sub_id`` for ``seconds``."""
+    out = []
+    deadline = time.monotonic() + seconds
+    while time.monotonic() < deadline:
+        msg = ws.recv(timeout=10)
+        if isinstance(msg, bytes) and msg[0] == 0x01:
+            sid, t = struct.unpack_from("<IQ", msg, 1)
+            if sid == sub_id:
+                out.append((t, msg[13:]))
+    return out
+
+
+def _key(ranges: np.ndarray) -> bytes:
+    """A revolution's ranges as a LaserScan carries them (noisy: one revolution's own)."""
+    r = np.asarray(ranges, dtype=np.float64)
+    return np.where(r > 0, r, np.inf).astype(np.float32).tobytes()
+
+
+def _robot_scans(link: RobotLink, stop: threading.Event, out: dict[bytes, int]) -> None:
+    """The robot's own ``scan`` op, polled: each revolution's first-beam time (monotonic)."""
+    with link.client() as c:  # type: ignore[attr-defined]
+        while not stop.wait(0.03):
+            try:
+                s = c.call("scan")
+            except RobotError:  # no revolution yet
+                continue
+            out[_key(np.frombuffer(s["ranges"], dtype="<f4"))] = int(s["t_start_ns"])
+
+
+def test_the_clock_offset_is_measured_at_the_fastest_round_trip() -> None:
+    calls = iter([0.03, 0.0, 0.01])  # the middle exchange is the fastest
+
+    def robot_now() -> int:
+        time.sleep(next(calls))
+        return time.monotonic_ns() + 123_456_789  # a robot booted at another time
+
+    clock = measure(robot_now, tries=3)
+    want = time.time_ns() - time.monotonic_ns() - 123_456_789
+    assert clock.round_trip_ns < 0.01e9
+    assert abs(clock.offset_ns - want) <= clock.round_trip_ns + 1e6  # (+ the clocks' drift)
+    assert clock(1_000) == 1_000 + clock.offset_ns
+
+
 def _robot_drive(link: RobotLink) -> Any:
     with link.client() as c:  # type: ignore[attr-defined]
         return c.call("status")["drive"]
@@ -91,6 +139,32 @@ def test_bridge_relays_telemetry_and_teleop_drives_and_stops(robot_link: RobotLi
             scan = m.deserialize(_first_message(ws, 2), "sensor_msgs/msg/LaserScan")
             assert len(scan.ranges) == 360 and scan.time_increment > 0
             assert 0.15 < float(min(r for r in scan.ranges if r < 1e9)) < 8.0  # a wall
+
+            # stamps: the robot's capture times (a revolution's first beam) on one clock, the
+            # robot's monotonic one plus a fixed offset onto the station's wall clock
+            robot_t: dict[bytes, int] = {}
+            stop = threading.Event()
+            poller = threading.Thread(target=_robot_scans, args=(robot_link, stop, robot_t))
+            poller.start()
+            try:
+                got = _messages(ws, 2, 2.5)
+            finally:
+                stop.set()
+                poller.join()
+            scans = [m.deserialize(p, "sensor_msgs/msg/LaserScan") for _, p in got]
+            stamps = [m.stamp_ns(s) for s in scans]
+            assert stamps == sorted(set(stamps))  # each revolution once, in order
+            offsets = [
+                st - robot_t[_key(np.asarray(s.ranges))]
+                for st, s in zip(stamps, scans, strict=True)
+                if _key(np.asarray(s.ranges)) in robot_t
+            ]
+            assert len(offsets) >= 2 and len(set(offsets)) == 1, offsets  # one offset, to the ns
+            # on the station's wall clock (log time: when the bridge got it), not since boot
+            for (log_t, _), st in zip(got, stamps, strict=True):
+                assert abs(log_t - st) < 2e9
+            poses = [m.deserialize(p, "nav_msgs/msg/Odometry") for _, p in _messages(ws, 1, 0.5)]
+            assert abs(m.stamp_ns(poses[-1]) - stamps[-1]) < 2e9  # one clock for every topic
 
             # Foxglove's Teleop panel: a client channel of geometry_msgs/msg/Twist in JSON
             ws.send(

@@ -20,7 +20,14 @@ previews in between. A Twist published by a client (Foxglove's Teleop panel,
 JSON or CDR) is the command while it is fresh: it is re-sent at ``SEND_HZ``
 (as ``station drive`` does) and dropped ``FRESH_S`` after the last one, or at
 once when the client leaves, with a ``stop``; the robot's own deadman stops
-the motors if the bridge itself dies. Message times are the station's clock.
+the motors if the bridge itself dies.
+
+Header stamps are the robot's capture times (a pose's camera frame, a
+revolution's first beam, the arbiter's last motor set-point, a preview's
+frame) on one clock, the robot's monotonic clock moved onto the station's
+wall clock by one offset (:mod:`station.bridge.clock`); a message's log time
+is when the bridge received it. Each pose, revolution, set-point and
+preview is sent once.
 """
 
 from __future__ import annotations
@@ -36,6 +43,7 @@ import numpy as np
 from foxglove import Capability, Channel, Schema
 from foxglove.websocket import Client, ClientChannel, ServerListener
 
+from station.bridge.clock import measure
 from station.bridge.live_map import LiveMap
 from station.client import RobotClient, RobotError, RobotTimeout
 from station.interop import messages as m
@@ -138,6 +146,8 @@ def _channels() -> dict[str, Channel]:
 class Bridge:
     def __init__(self, client: RobotClient, host: str = "127.0.0.1", port: int = 8765) -> None:
         self.client = client
+        # before serving: a robot that does not answer leaves no server behind
+        self.clock = measure(lambda: int(client.call("status")["t_ns"]))
         self.teleop = _Teleop()
         self.server = foxglove.start_server(
             name="odomlab",
@@ -151,11 +161,19 @@ class Bridge:
         self.ch = _channels()
         self.map = LiveMap()
         self.pose: tuple[float, float, float] | None = None
+        self.seen: dict[str, int] = {}  # the robot time of what was last sent, per kind
         self.stop_event = threading.Event()
         self.sent_drive = False
 
-    def publish(self, topic: str, msg: Any, t_ns: int) -> None:
-        self.ch[topic].log(m.serialize(msg), log_time=t_ns)
+    def publish(self, topic: str, msg: Any) -> None:
+        self.ch[topic].log(m.serialize(msg), log_time=time.time_ns())
+
+    def _new(self, kind: str, robot_ns: int) -> bool:
+        """Whether ``robot_ns`` is a newer capture of ``kind`` than the last one sent."""
+        if self.seen.get(kind) == robot_ns:
+            return False
+        self.seen[kind] = robot_ns
+        return True
 
     def run(self) -> None:
         """Until ``stop_event``: drive at SEND_HZ, then telemetry, scans, previews, the map."""
@@ -177,9 +195,9 @@ class Bridge:
                     self._map()
                 if start >= due["static"]:  # WebSocket has no latching: repeat it
                     due["static"] = start + 1.0
-                    now = time.time_ns()
-                    tf = m.planar_transform(now, m.BASE, m.LASER, 0.0, 0.0, 0.0)
-                    self.publish("/tf_static", m.tf_message([tf]), now)
+                    # (the station's wall clock is the one the robot's times are put on)
+                    tf = m.planar_transform(time.time_ns(), m.BASE, m.LASER, 0.0, 0.0, 0.0)
+                    self.publish("/tf_static", m.tf_message([tf]))
                 self.stop_event.wait(max(0.0, period - (time.monotonic() - start)))
         finally:
             if self.sent_drive:
@@ -206,40 +224,42 @@ class Bridge:
             t = self.client.telemetry(timeout_s=0.0)
         except RobotTimeout:
             return
-        now = time.time_ns()
         d = t.drive
-        self.publish("/cmd_vel", m.twist_stamped(now, d.cmd_linear, d.cmd_angular), now)
-        self.publish("/cmd_vel_limited", m.twist_stamped(now, d.linear, d.angular), now)
+        if self._new("drive", d.motors_set_ns):
+            at = self.clock(d.motors_set_ns)
+            self.publish("/cmd_vel", m.twist_stamped(at, d.cmd_linear, d.cmd_angular))
+            self.publish("/cmd_vel_limited", m.twist_stamped(at, d.linear, d.angular))
         health = {name: s.health for name, s in t.sensors.items()}
-        self.publish("/diagnostics", m.diagnostics(now, health), now)
+        self.publish("/diagnostics", m.diagnostics(self.clock(t.t_ns), health))
         if t.pose is not None:
             p = t.pose
             self.pose = (p.x, p.y, p.theta)
-            self.publish("/groundtruth/odom", m.odometry(now, m.MAP, p.x, p.y, p.theta), now)
-            tf = m.planar_transform(now, m.MAP, m.BASE, p.x, p.y, p.theta)
-            self.publish("/tf", m.tf_message([tf]), now)
+            if self._new("pose", p.t_ns):
+                at = self.clock(p.t_ns)
+                self.publish("/groundtruth/odom", m.odometry(at, m.MAP, p.x, p.y, p.theta))
+                tf = m.planar_transform(at, m.MAP, m.BASE, p.x, p.y, p.theta)
+                self.publish("/tf", m.tf_message([tf]))
 
     def _scan(self) -> None:
         s = self._call("scan")
-        if s is None:
+        if s is None or not self._new("scan", s["t_start_ns"]):
             return
         a = np.frombuffer(s["angles"], dtype="<f4").astype(np.float64)
         r = np.frombuffer(s["ranges"], dtype="<f4").astype(np.float64)
-        now = time.time_ns()
-        span = s["t_end_ns"] - s["t_start_ns"]
-        self.publish("/scan", m.laser_scan(now, now + span, a, r, 0.15, 12.0), now)
+        start, end = self.clock(s["t_start_ns"]), self.clock(s["t_end_ns"])
+        self.publish("/scan", m.laser_scan(start, end, a, r, 0.15, 12.0))
         if self.pose is not None:
             self.map.add(a, r, self.pose)
 
     def _preview(self) -> None:
         p = self._call("preview", max_width=640)
-        if p is not None:
-            now = time.time_ns()
-            self.publish("/camera/image/compressed", m.compressed_image(now, p["jpeg"]), now)
+        if p is not None and self._new("preview", p["t_ns"]):
+            msg = m.compressed_image(self.clock(p["t_ns"]), p["jpeg"])
+            self.publish("/camera/image/compressed", msg)
 
     def _map(self) -> None:
         g = self.map.grid
-        if g is not None:
-            now = time.time_ns()
-            msg = m.occupancy_grid(now, g.resolution, g.origin, g.probabilities(), g.known())
-            self.publish("/map", msg, now)
+        if g is not None:  # as of the newest revolution in it
+            at = self.clock(self.seen["scan"])
+            msg = m.occupancy_grid(at, g.resolution, g.origin, g.probabilities(), g.known())
+            self.publish("/map", msg)
