@@ -21,8 +21,8 @@ import pytest
 
 from shared import recordlog
 from shared.session import RECORDS, SessionReader, read_manifest, write_manifest
-from station.cli import EXIT_DAMAGED, EXIT_RECORDS_MISSING
 from station.cli import main as station_main
+from station.commands.inspect import EXIT_DAMAGED, EXIT_RECORDS_MISSING
 from tests.conftest import robotd, station
 
 DATA = Path(__file__).parent / "data"

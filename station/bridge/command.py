@@ -34,7 +34,7 @@ def add_bridge_parser(sub: Any, add_link_args: Any) -> None:
 
 def cmd_bridge(args: argparse.Namespace) -> int:
     from station.bridge.server import Bridge
-    from station.cli import connect
+    from station.commands.common import connect
 
     with connect(args) as client:
         bridge = Bridge(client, args.host, args.port)

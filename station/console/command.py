@@ -34,7 +34,7 @@ def parse_listen(text: str) -> tuple[str, int]:
 
 
 def add_parser(sub: Any) -> None:
-    from station.cli import add_link_args
+    from station.commands.common import add_link_args
 
     p = sub.add_parser(
         "console",
@@ -58,7 +58,7 @@ def add_parser(sub: Any) -> None:
 
 
 def cmd_console(args: argparse.Namespace) -> int:
-    from station.cli import station_config
+    from station.commands.common import station_config
 
     host, port = parse_listen(args.listen)
     cfg = station_config(args)

@@ -1,0 +1,1 @@
+"""The station's commands: one module per command group, its parser beside its run functions."""
