@@ -322,42 +322,12 @@ def pull_session(
     # with delete_remote it is fetched and checked again: the robot's copy goes only
     # after a full digest check, not after a stat of the local files
     if not (force or delete_remote) and pulled.unchanged(dest / session_id, info.sha256):
-        return PullResult(
-            id=session_id,
-            path=str(dest / session_id),
-            bytes=info.size,
-            sha256=info.sha256,
-            resumed_from=0,
-            sent_bytes=0,
-            deleted_remote=False,
-            transfer_s=0.0,
-            verify_s=0.0,
-            skipped=True,
-        )
+        return _skipped(info, dest)
     part.parent.mkdir(parents=True, exist_ok=True)
 
     t0 = time.monotonic()
     with _locked_part(part) as fd:
-        have = os.fstat(fd).st_size
-        sc = _read_sidecar(sidecar_path)
-        same = sc is not None and (sc.id, sc.size, sc.sha256) == (info.id, info.size, info.sha256)
-        if same and have <= info.size:  # a longer one cannot be a prefix of this archive
-            hasher, resumed = _hash_prefix(fd, have)
-        else:
-            hasher, resumed = hashlib.sha256(), 0
-        if resumed == 0:
-            # a fresh download: the sidecar goes to disk before the first byte
-            os.ftruncate(fd, 0)
-            sidecar = Sidecar(
-                format=SIDECAR_FORMAT,
-                id=info.id,
-                size=info.size,
-                sha256=info.sha256,
-                chunk_bytes=chunk_bytes,
-            )
-            write_atomic(sidecar_path, msgspec.json.encode(sidecar) + b"\n")
-        elif have != resumed:
-            os.ftruncate(fd, resumed)
+        hasher, resumed = _resume_or_start(fd, sidecar_path, info, chunk_bytes)
         if progress is not None:
             progress(resumed, info.size)
         sent = _transfer(
@@ -372,32 +342,14 @@ def pull_session(
             part=part,
         )
         t1 = time.monotonic()
-        digest = hasher.hexdigest()
-        if digest != info.sha256:
-            _discard(part, sidecar_path)
-            raise PullError(
-                f"{session_id}: SHA-256 mismatch after download: expected {info.sha256}, got "
-                f"{digest} (the part file"
-                + (f", resumed at byte {resumed}," if resumed else "")
-                + " was corrupt); the partial download was discarded: pull again to "
-                "download it from scratch"
-            )
+        _check_digest(hasher.hexdigest(), info, resumed, part, sidecar_path)
         # verified again by verify_and_unpack, reading the file back: what is unpacked
         # is what is on the disk, not what went through our hasher
         folder = verify_and_unpack(part, info.sha256, dest)
         _discard(part, sidecar_path)
     t2 = time.monotonic()
     if delete_remote:
-        from station.client import RobotError
-
-        try:
-            client.call("session_delete", id=session_id)
-        except RobotError as e:
-            raise RobotError(
-                e.code,
-                f"{session_id} is pulled and verified in {folder}, but deleting it on "
-                f"the robot failed: {e.message}",
-            ) from None
+        _delete_remote(client, session_id, folder)
     return PullResult(
         id=session_id,
         path=str(folder),
@@ -409,6 +361,80 @@ def pull_session(
         transfer_s=t1 - t0,
         verify_s=t2 - t1,
     )
+
+
+def _skipped(info: ArchiveInfo, dest: Path) -> PullResult:
+    """The result for a session already pulled from this archive, its files unchanged."""
+    return PullResult(
+        id=info.id,
+        path=str(dest / info.id),
+        bytes=info.size,
+        sha256=info.sha256,
+        resumed_from=0,
+        sent_bytes=0,
+        deleted_remote=False,
+        transfer_s=0.0,
+        verify_s=0.0,
+        skipped=True,
+    )
+
+
+def _resume_or_start(
+    fd: int, sidecar_path: Path, info: ArchiveInfo, chunk_bytes: int
+) -> tuple[Any, int]:
+    """(running SHA-256, bytes kept) of the part file: its prefix when it is one of this
+    archive, else nothing (and a new sidecar)."""
+    have = os.fstat(fd).st_size
+    sc = _read_sidecar(sidecar_path)
+    same = sc is not None and (sc.id, sc.size, sc.sha256) == (info.id, info.size, info.sha256)
+    if same and have <= info.size:  # a longer one cannot be a prefix of this archive
+        hasher, resumed = _hash_prefix(fd, have)
+    else:
+        hasher, resumed = hashlib.sha256(), 0
+    if resumed == 0:
+        # a fresh download: the sidecar goes to disk before the first byte
+        os.ftruncate(fd, 0)
+        sidecar = Sidecar(
+            format=SIDECAR_FORMAT,
+            id=info.id,
+            size=info.size,
+            sha256=info.sha256,
+            chunk_bytes=chunk_bytes,
+        )
+        write_atomic(sidecar_path, msgspec.json.encode(sidecar) + b"\n")
+    elif have != resumed:
+        os.ftruncate(fd, resumed)
+    return hasher, resumed
+
+
+def _check_digest(
+    digest: str, info: ArchiveInfo, resumed: int, part: Path, sidecar_path: Path
+) -> None:
+    """A download whose digest is not the robot's is discarded, to start afresh next time."""
+    if digest == info.sha256:
+        return
+    _discard(part, sidecar_path)
+    raise PullError(
+        f"{info.id}: SHA-256 mismatch after download: expected {info.sha256}, got "
+        f"{digest} (the part file"
+        + (f", resumed at byte {resumed}," if resumed else "")
+        + " was corrupt); the partial download was discarded: pull again to "
+        "download it from scratch"
+    )
+
+
+def _delete_remote(client: RobotClient, session_id: str, folder: Path) -> None:
+    """Delete the robot's copy of a session pulled and verified in ``folder``."""
+    from station.client import RobotError
+
+    try:
+        client.call("session_delete", id=session_id)
+    except RobotError as e:
+        raise RobotError(
+            e.code,
+            f"{session_id} is pulled and verified in {folder}, but deleting it on "
+            f"the robot failed: {e.message}",
+        ) from None
 
 
 def pullable_sessions(client: RobotClient) -> tuple[list[str], list[str]]:

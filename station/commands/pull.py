@@ -5,9 +5,13 @@ from __future__ import annotations
 import argparse
 import sys
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from station.commands.common import Console, add_link_args, connect
+
+if TYPE_CHECKING:
+    from station.client import RobotClient
+    from station.pull import PullResult
 
 
 def add_parser(sub: Any) -> None:
@@ -41,54 +45,19 @@ def add_parser(sub: Any) -> None:
 
 def cmd_pull(args: argparse.Namespace) -> int:
     """Download sessions; the JSON list is printed even when a later session fails."""
-    from rich.progress import (
-        BarColumn,
-        DownloadColumn,
-        Progress,
-        TextColumn,
-        TimeRemainingColumn,
-        TransferSpeedColumn,
-    )
-
-    from shared.session import validate_session_id
     from station import pull
 
-    if bool(args.ids) == bool(args.all):
-        raise ValueError("pull: give session ids or --all (not both)")
-    chunk_kib = args.chunk_kib if args.chunk_kib is not None else pull.DEFAULT_CHUNK_BYTES >> 10
-    window = args.window if args.window is not None else pull.DEFAULT_WINDOW
-    if not 1 <= chunk_kib <= pull.MAX_CHUNK_BYTES >> 10 or not 1 <= window <= 256:
-        raise ValueError(
-            f"pull: --chunk-kib must be 1..{pull.MAX_CHUNK_BYTES >> 10}, --window 1..256"
-        )
+    chunk_kib, window = _chunk_and_window(args)
     err = Console(stderr=True)
     results: list[pull.PullResult] = []
     with connect(args) as client:
         dest = args.dest if args.dest is not None else client.cfg.data_path
-        refused: list[str] = []
-        if args.all:
-            ids, refused = pull.pullable_sessions(client)
-        else:  # ids, unique prefixes or labels, each then checked as the robot checks it
-            from station.session_ids import resolve_all
-
-            for word in args.ids:  # a path in it is no id, prefix or label: refused unasked
-                if any(c in word for c in "/\\\0") or word in (".", ".."):
-                    validate_session_id(word)
-            listed = client.call("session_list")
-            ids = [validate_session_id(i) for i in resolve_all(listed, list(args.ids))]
+        ids, refused = _session_ids(client, args)
         for line in refused:
             print(f"station: pull: {line}: skipped", file=sys.stderr)
         if not ids and not args.json:
             err.print("pull: no closed sessions on the robot")
-        bar = Progress(
-            TextColumn("{task.description}"),
-            BarColumn(),
-            DownloadColumn(),
-            TransferSpeedColumn(),
-            TimeRemainingColumn(),
-            console=err,
-            disable=not err.is_terminal,
-        )
+        bar = _progress_bar(err)
         try:
             with bar:
                 for sid in ids:
@@ -108,18 +77,8 @@ def cmd_pull(args: argparse.Namespace) -> int:
                         force=args.force,
                     )
                     results.append(r)
-                    if r.skipped and not args.json:
-                        print(f"skipped {sid}: already pulled and unchanged in {r.path}")
-                    elif not args.json:
-                        resumed = f", resumed at {r.resumed_from / 1e6:.1f} MB" * bool(
-                            r.resumed_from
-                        )
-                        gone = ", deleted on the robot" * r.deleted_remote
-                        mbps = r.sent_bytes / 1e6 / max(r.transfer_s, 1e-9)
-                        print(
-                            f"pulled {sid}: {r.bytes / 1e6:.1f} MB at {mbps:.0f} MB/s "
-                            f"into {r.path}{resumed}{gone}"
-                        )
+                    if not args.json:
+                        print(_pulled_line(r))
         except OSError as e:  # the station's disk (full, read-only): what arrived is kept
             if isinstance(e, FileNotFoundError | TimeoutError):  # main's own messages
                 raise
@@ -129,6 +88,70 @@ def cmd_pull(args: argparse.Namespace) -> int:
             if args.json:
                 print(pull.results_json(results))
     return 1 if refused else 0
+
+
+def _chunk_and_window(args: argparse.Namespace) -> tuple[int, int]:
+    """--chunk-kib and --window, their defaults filled in, checked before connecting."""
+    from station import pull
+
+    if bool(args.ids) == bool(args.all):
+        raise ValueError("pull: give session ids or --all (not both)")
+    chunk_kib = args.chunk_kib if args.chunk_kib is not None else pull.DEFAULT_CHUNK_BYTES >> 10
+    window = args.window if args.window is not None else pull.DEFAULT_WINDOW
+    if not 1 <= chunk_kib <= pull.MAX_CHUNK_BYTES >> 10 or not 1 <= window <= 256:
+        raise ValueError(
+            f"pull: --chunk-kib must be 1..{pull.MAX_CHUNK_BYTES >> 10}, --window 1..256"
+        )
+    return chunk_kib, window
+
+
+def _session_ids(client: RobotClient, args: argparse.Namespace) -> tuple[list[str], list[str]]:
+    """The ids to pull, and the robot's listed sessions refused (only with --all)."""
+    from shared.session import validate_session_id
+    from station import pull
+
+    if args.all:
+        return pull.pullable_sessions(client)
+    # ids, unique prefixes or labels, each then checked as the robot checks it
+    from station.session_ids import resolve_all
+
+    for word in args.ids:  # a path in it is no id, prefix or label: refused unasked
+        if any(c in word for c in "/\\\0") or word in (".", ".."):
+            validate_session_id(word)
+    listed = client.call("session_list")
+    return [validate_session_id(i) for i in resolve_all(listed, list(args.ids))], []
+
+
+def _progress_bar(err: Any) -> Any:
+    """One bar per session on stderr (none when stderr is not a terminal)."""
+    from rich.progress import (
+        BarColumn,
+        DownloadColumn,
+        Progress,
+        TextColumn,
+        TimeRemainingColumn,
+        TransferSpeedColumn,
+    )
+
+    return Progress(
+        TextColumn("{task.description}"),
+        BarColumn(),
+        DownloadColumn(),
+        TransferSpeedColumn(),
+        TimeRemainingColumn(),
+        console=err,
+        disable=not err.is_terminal,
+    )
+
+
+def _pulled_line(r: PullResult) -> str:
+    """What one session's pull did, in a line."""
+    if r.skipped:
+        return f"skipped {r.id}: already pulled and unchanged in {r.path}"
+    resumed = f", resumed at {r.resumed_from / 1e6:.1f} MB" * bool(r.resumed_from)
+    gone = ", deleted on the robot" * r.deleted_remote
+    mbps = r.sent_bytes / 1e6 / max(r.transfer_s, 1e-9)
+    return f"pulled {r.id}: {r.bytes / 1e6:.1f} MB at {mbps:.0f} MB/s into {r.path}{resumed}{gone}"
 
 
 def cmd_verify(args: argparse.Namespace) -> int:
