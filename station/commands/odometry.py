@@ -11,8 +11,13 @@ from station.commands.common import Console, console
 
 
 def add_parser(sub: Any) -> None:
-    """``evaluate``, ``odometry`` and ``train`` (the first and last import numpy: built
-    only when they run)."""
+    """``evaluate``, ``odometry`` and ``train``."""
+    _add_evaluate(sub)
+    _add_odometry(sub)
+    _add_train(sub)
+
+
+def _add_evaluate(sub: Any) -> None:
     if sub.wants("evaluate"):  # its module imports numpy: only when it runs
         from station import evaluation as evl
 
@@ -63,6 +68,8 @@ def add_parser(sub: Any) -> None:
         ev.add_argument("--json", action="store_true", help="print one JSON object")
         ev.set_defaults(func=cmd_evaluate)
 
+
+def _add_odometry(sub: Any) -> None:
     od = sub.add_parser(
         "odometry",
         help="odometry from a session's (or a CARMEN log's) sensors by one method (TUM "
@@ -101,6 +108,8 @@ def add_parser(sub: Any) -> None:
     )
     od.set_defaults(func=cmd_odometry)
 
+
+def _add_train(sub: Any) -> None:
     if sub.wants("train"):  # its module imports numpy: only when it runs
         from station.learned.command import add_train_arguments
 
