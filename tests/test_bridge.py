@@ -8,6 +8,7 @@ soon after the client goes away.
 from __future__ import annotations
 
 import json
+import math
 import struct
 import subprocess
 import sys
@@ -20,6 +21,7 @@ from websockets.sync.client import ClientConnection, connect
 
 from station.bridge.clock import measure
 from station.bridge.command import LAYOUT
+from station.bridge.live_map import PoseHistory
 from station.bridge.server import TOPICS
 from station.client import RobotError
 from station.interop import messages as m
@@ -90,6 +92,40 @@ def _robot_scans(link: RobotLink, stop: threading.Event, out: dict[bytes, int]) 
             out[_key(np.frombuffer(s["ranges"], dtype="<f4"))] = int(s["t_start_ns"])
 
 
+def _leaves(node: Any) -> list[str]:
+    return [node] if isinstance(node, str) else _leaves(node["first"]) + _leaves(node["second"])
+
+
+def _topics(node: Any) -> set[str]:
+    """Every string in the layout's panel configs that names a topic (or a field of one)."""
+    if isinstance(node, dict):
+        return set().union(*(_topics(v) for v in node.values())) if node else set()
+    if isinstance(node, list):
+        return set().union(*(_topics(v) for v in node)) if node else set()
+    if isinstance(node, str) and node.startswith("/"):
+        return {node.split(".")[0]}
+    return set()
+
+
+def test_the_layout_is_a_foxglove_layout_of_our_topics() -> None:
+    """The shape Foxglove's (and Studio 1.48's, see bench/foxglove_studio) layout import takes."""
+    layout = json.loads(LAYOUT.read_text())
+    assert set(layout) == {"configById", "globalVariables", "userNodes", "playbackConfig", "layout"}
+    panels = layout["configById"]
+    assert sorted(_leaves(layout["layout"])) == sorted(panels)  # every panel placed, once
+    assert {p.split("!")[0] for p in panels} == {
+        "3D",
+        "Image",
+        "Teleop",
+        "Plot",
+        "DiagnosticSummary",
+    }
+    bag_only = {"/groundtruth/path", "/odometry/rotary_gyro/path"}  # station export's, with results
+    teleop = panels["Teleop!odomlab"]["topic"]
+    assert _topics(panels) - {teleop} <= set(TOPICS) | bag_only
+    assert panels["3D!odomlab"]["followTf"] == m.BASE
+
+
 def test_the_clock_offset_is_measured_at_the_fastest_round_trip() -> None:
     calls = iter([0.03, 0.0, 0.01])  # the middle exchange is the fastest
 
@@ -102,6 +138,21 @@ def test_the_clock_offset_is_measured_at_the_fastest_round_trip() -> None:
     assert clock.round_trip_ns < 0.01e9
     assert abs(clock.offset_ns - want) <= clock.round_trip_ns + 1e6  # (+ the clocks' drift)
     assert clock(1_000) == 1_000 + clock.offset_ns
+
+
+def test_a_scan_is_placed_at_the_pose_of_its_own_time() -> None:
+    h = PoseHistory()
+    assert h.at(0) is None
+    h.add(1_000_000_000, (1.0, 0.0, math.pi - 0.1))
+    h.add(1_100_000_000, (2.0, 1.0, -math.pi + 0.1))  # across +-pi: the short way round
+    h.add(1_050_000_000, (9.0, 9.0, 0.0))  # out of order: ignored
+    x, y, th = h.at(1_025_000_000)  # type: ignore[misc]
+    assert (x, y) == (1.25, 0.25) and math.isclose(th, math.pi - 0.05)
+    assert h.at(1_300_000_000) == (2.0, 1.0, -math.pi + 0.1)  # held, within the gap
+    assert h.at(1_500_000_000) is None and h.at(600_000_000) is None  # too far from any pose
+    h.add(2_000_000_000, (3.0, 1.0, 0.0))  # after a long gap: the nearest, not a blend
+    assert h.at(1_200_000_000) == (2.0, 1.0, -math.pi + 0.1)
+    assert h.at(1_550_000_000) is None
 
 
 def _robot_drive(link: RobotLink) -> Any:

@@ -35,6 +35,7 @@ from __future__ import annotations
 import json
 import threading
 import time
+from collections import deque
 from dataclasses import dataclass
 from typing import Any
 
@@ -44,7 +45,7 @@ from foxglove import Capability, Channel, Schema
 from foxglove.websocket import Client, ClientChannel, ServerListener
 
 from station.bridge.clock import measure
-from station.bridge.live_map import LiveMap
+from station.bridge.live_map import LiveMap, PoseHistory
 from station.client import RobotClient, RobotError, RobotTimeout
 from station.interop import messages as m
 from station.teleop_keys import SEND_HZ
@@ -160,7 +161,9 @@ class Bridge:
         self.port = self.server.port
         self.ch = _channels()
         self.map = LiveMap()
-        self.pose: tuple[float, float, float] | None = None
+        self.poses = PoseHistory()
+        # revolutions waiting for a pose after their middle: (middle, angles, ranges)
+        self.unplaced: deque[tuple[int, np.ndarray, np.ndarray]] = deque(maxlen=8)
         self.seen: dict[str, int] = {}  # the robot time of what was last sent, per kind
         self.stop_event = threading.Event()
         self.sent_drive = False
@@ -233,7 +236,8 @@ class Bridge:
         self.publish("/diagnostics", m.diagnostics(self.clock(t.t_ns), health))
         if t.pose is not None:
             p = t.pose
-            self.pose = (p.x, p.y, p.theta)
+            self.poses.add(p.t_ns, (p.x, p.y, p.theta))
+            self._place_scans()
             if self._new("pose", p.t_ns):
                 at = self.clock(p.t_ns)
                 self.publish("/groundtruth/odom", m.odometry(at, m.MAP, p.x, p.y, p.theta))
@@ -248,8 +252,18 @@ class Bridge:
         r = np.frombuffer(s["ranges"], dtype="<f4").astype(np.float64)
         start, end = self.clock(s["t_start_ns"]), self.clock(s["t_end_ns"])
         self.publish("/scan", m.laser_scan(start, end, a, r, 0.15, 12.0))
-        if self.pose is not None:
-            self.map.add(a, r, self.pose)
+        self.unplaced.append(((s["t_start_ns"] + s["t_end_ns"]) // 2, a, r))
+        self._place_scans()
+
+    def _place_scans(self) -> None:
+        """Into the live map: each revolution once a pose after its middle has come."""
+        newest = self.poses.newest_ns()
+        while self.unplaced and newest is not None and self.unplaced[0][0] <= newest:
+            mid, a, r = self.unplaced.popleft()
+            pose = self.poses.at(mid)
+            if pose is not None:
+                self.map.add(a, r, pose)
+                self.seen["placed"] = mid
 
     def _preview(self) -> None:
         p = self._call("preview", max_width=640)
@@ -260,6 +274,6 @@ class Bridge:
     def _map(self) -> None:
         g = self.map.grid
         if g is not None:  # as of the newest revolution in it
-            at = self.clock(self.seen["scan"])
+            at = self.clock(self.seen["placed"])
             msg = m.occupancy_grid(at, g.resolution, g.origin, g.probabilities(), g.known())
             self.publish("/map", msg)
