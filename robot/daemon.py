@@ -30,6 +30,7 @@ from robot.clock import MonotonicClock
 from robot.config import Config, config_to_dict
 from robot.devices.base import Frame
 from robot.drive_source import DriveSource
+from robot.frame_phase import FramePhase
 from robot.live_pose import LivePose
 from robot.preview import Preview, PreviewSource
 from robot.recorder import (
@@ -248,20 +249,33 @@ class Daemon:
         frame_offset: int,
     ) -> None:
         late_ns = round(self.cfg.session.late_fraction * period_ns)
+        phase = FramePhase(frame_offset, period_ns)
         last_seq = -1
+        last_t = -1
         k = 0
         while True:
             tick = t0 + k * period_ns
             await sleep_until_ns(tick)
             wake = self.clock.now_ns()
-            # the capture time this tick's frame should have (ticks are phase-locked to frames)
-            expected = tick - frame_offset
-            frame = await self._frame_for_tick(last_seq, expected, period_ns, tick + late_ns)
+            expected = phase.expected(tick)
+            frame, newest = await self._frame_for_tick(
+                last_seq, expected, period_ns, tick + late_ns
+            )
+            if newest is not None and wake - tick <= late_ns:
+                old = phase.observe(tick, newest)
+                if old is not None:
+                    log.info(
+                        "camera delivery delay changed from %.0f to %.0f ms: ticks re-locked",
+                        old / 1e6,
+                        phase.offset_ns / 1e6,
+                    )
             if frame is not None:
                 last_seq = frame.seq
                 self._camera_seq = (self.clock.now_ns(), frame.seq)
                 self._feed_pose(frame)
-            t_rec = frame.t_ns if frame is not None else expected
+            # a re-lock to a longer delay moves the expected time back: times stay increasing
+            t_rec = frame.t_ns if frame is not None else max(expected, last_t + 1)
+            last_t = t_rec
             reached = await self._streams_at(sampler, t_rec)
             missed = self.rig.camera is not None and frame is None
             late = wake - tick > late_ns or missed or not reached
@@ -303,8 +317,8 @@ class Daemon:
 
     async def _frame_for_tick(
         self, last_seq: int, expected_ns: int, period_ns: int, wait_until_ns: int
-    ) -> Frame | None:
-        """The camera frame that belongs to this tick, or None when there is none.
+    ) -> tuple[Frame | None, int | None]:
+        """(the camera frame that belongs to this tick or None, the newest frame's capture time).
 
         A frame belongs to the tick whose expected capture time is nearest; a
         newer one (the loop fell behind) is left for a later tick, so record
@@ -313,16 +327,19 @@ class Daemon:
         """
         camera = self.rig.camera
         if camera is None:
-            return None
+            return None, None
         loop = asyncio.get_running_loop()
+        newest: int | None = None
         while True:
             frame = await loop.run_in_executor(self._grab, camera.latest)
+            if frame is not None:
+                newest = frame.t_ns
             if frame is not None and frame.seq != last_seq:
                 if frame.t_ns > expected_ns + period_ns // 2:
-                    return None  # belongs to a later tick: this one missed its frame
-                return frame
+                    return None, newest  # belongs to a later tick: this one missed its frame
+                return frame, newest
             if self.clock.now_ns() >= wait_until_ns:
-                return None
+                return None, newest
             await asyncio.sleep(0.002)
 
     async def _streams_at(self, sampler: Sampler, t_ns: int) -> bool:
