@@ -14,6 +14,10 @@ record small and decoding fast; ``as_arrays`` turns them into numpy arrays.
 
 from __future__ import annotations
 
+import functools
+from collections.abc import Iterable
+from typing import Any
+
 import msgspec
 import numpy as np
 import numpy.typing as npt
@@ -135,6 +139,47 @@ def encode_record(record: Record) -> bytes:
 
 def decode_record(body: bytes | memoryview) -> Record:
     return _decoder.decode(body)
+
+
+#: A record's fields, in order.
+FIELDS: tuple[str, ...] = Record.__struct_fields__
+
+
+class FieldError(ValueError):
+    """A field asked for that records do not have."""
+
+
+def partial_decoder(fields: Iterable[str]) -> msgspec.msgpack.Decoder[Any]:
+    """A decoder of only ``fields`` of a record (and ``seq``, always).
+
+    It decodes into a struct with just those fields, of the same types and
+    defaults as ``Record``'s, so msgspec skips every other field of the map
+    unread (a skipped byte string costs a length, not a copy) and validates
+    the asked ones exactly as a whole record's.
+    """
+    wanted = set(fields) | {"seq"}
+    unknown = wanted - set(FIELDS)
+    if unknown:
+        raise FieldError(f"records have no field {', '.join(sorted(unknown))} (fields: {FIELDS})")
+    return _partial(tuple(f for f in FIELDS if f in wanted))
+
+
+@functools.lru_cache(maxsize=32)
+def _partial(names: tuple[str, ...]) -> msgspec.msgpack.Decoder[Any]:
+    if names == FIELDS:
+        return _decoder
+    spec: list[Any] = []
+    for f in msgspec.structs.fields(Record):
+        if f.name not in names:
+            continue
+        if f.required:
+            spec.append((f.name, f.type))
+        elif f.default_factory is not msgspec.NODEFAULT:
+            spec.append((f.name, f.type, msgspec.field(default_factory=f.default_factory)))
+        else:
+            spec.append((f.name, f.type, f.default))
+    cls = msgspec.defstruct("PartialRecord_" + "_".join(names), spec, frozen=True)
+    return msgspec.msgpack.Decoder(cls)
 
 
 def pack_i8(values: npt.ArrayLike) -> bytes:

@@ -11,17 +11,21 @@ Layout of a session folder::
 from __future__ import annotations
 
 import re
-from collections.abc import Callable, Iterator
-from dataclasses import dataclass
+import threading
+from collections import Counter, OrderedDict
+from collections.abc import Callable, Collection, Iterator
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import msgspec
 import numpy as np
+import numpy.typing as npt
 
+from shared import index_cache, recordlog
 from shared.atomic import write_atomic
 from shared.log_index import Entry, LogDamage, build_index, read_bodies
-from shared.records import Record, decode_record
+from shared.records import ENCODER_CHANNELS, FIELDS, Record, partial_decoder
 
 MANIFEST = "manifest.json"
 RECORDS = "records.log"
@@ -30,6 +34,7 @@ SIM_TRUTH_HEADER = (
     "# SIMULATION TRUTH: the simulator's true pose, not sensor data\nseq,t_ns,x,y,theta,v,w\n"
 )
 
+FloatArray = npt.NDArray[np.float64]
 _ID_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,79}$")
 
 
@@ -126,6 +131,39 @@ def read_manifest(folder: Path) -> Manifest:
         raise ValueError(f"{path}: manifest is not valid JSON: {e}") from None
 
 
+def channels_of(manifest: Manifest) -> tuple[str, ...]:
+    """A session's encoder channels in its counts' order: the manifest's, or for a
+    session whose manifest lists none, ``ENCODER_CHANNELS``."""
+    return tuple(manifest.encoder_channels) or ENCODER_CHANNELS
+
+
+def standard_counts(counts: npt.ArrayLike, channels: tuple[str, ...]) -> FloatArray:
+    """Counts (n x len(channels), a session's order) as n x 4 in ``ENCODER_CHANNELS``
+    order, NaN in a column the session does not have: the one remapping of channels."""
+    c = np.asarray(counts, dtype=np.float64).reshape(-1, len(channels))
+    out = np.full((len(c), len(ENCODER_CHANNELS)), np.nan)
+    for j, ch in enumerate(ENCODER_CHANNELS):
+        if ch in channels:
+            out[:, j] = c[:, channels.index(ch)]
+    return out
+
+
+@dataclass
+class ReadStats:
+    """What this process has read: for the tests and the bench, which count decodes."""
+
+    index_builds: Counter[str] = field(default_factory=Counter)  # log -> indexes built
+    # (log, field) -> records whose field was decoded; "*": the index's validating decode
+    decoded: Counter[tuple[str, str]] = field(default_factory=Counter)
+
+    def reset(self) -> None:
+        self.index_builds.clear()
+        self.decoded.clear()
+
+
+STATS = ReadStats()
+
+
 @dataclass(frozen=True)
 class SimTruth:
     seq: np.ndarray
@@ -142,6 +180,10 @@ class SessionReader:
 
     Records come one per ``seq``, in ``seq`` order, whatever damage the log has
     (``shared.log_index``); ``damage`` says what is missing or was dropped.
+    The index of the records' places is built once per log and kept beside it
+    (``shared.index_cache``); then any record can be read on its own
+    (``record(i)``, ``frame(i)``), and ``iter_records(fields=...)`` decodes
+    only the fields asked for (``shared.records.partial_decoder``).
     """
 
     def __init__(self, folder: Path) -> None:
@@ -151,11 +193,23 @@ class SessionReader:
         if not self.log_path.is_file():
             raise FileNotFoundError(f"{self.log_path}: session has no record log")
         self._index: tuple[list[Entry], LogDamage] | None = None
+        self._key = str(self.log_path.resolve())
+
+    @property
+    def channels(self) -> tuple[str, ...]:
+        """The session's encoder channels, in the order of its counts vectors."""
+        return channels_of(self.manifest)
 
     def index(self) -> list[Entry]:
-        """The records' places, by seq (the log is read once, the first time)."""
+        """The records' places, by seq (the log is read once, then its cache beside it)."""
         if self._index is None:
-            self._index = build_index(self.log_path, self.manifest.counts.records)
+            expected = self.manifest.counts.records
+            self._index = index_cache.load(self.log_path, expected)
+            if self._index is None:
+                self._index = build_index(self.log_path, expected)
+                STATS.index_builds[self._key] += 1
+                STATS.decoded[self._key, "*"] += len(self._index[0])
+                index_cache.save(self.log_path, *self._index)
             damage = self._index[1]
             key = self.folder.resolve()
             if damage.any and _damage_reporter is not None and key not in _reported:
@@ -169,17 +223,75 @@ class SessionReader:
         assert self._index is not None
         return self._index[1]
 
+    def __len__(self) -> int:
+        return len(self.index())
+
+    def frames(self) -> Iterator[tuple[Entry, bytes]]:
+        """Each record's place and msgpack body (its log frame's, checked again), by seq."""
+        return read_bodies(self.log_path, self.index())
+
     def bodies(self) -> Iterator[bytes]:
         """The records' msgpack bodies, by seq."""
-        for _entry, body in read_bodies(self.log_path, self.index()):
+        for _entry, body in self.frames():
             yield body
 
+    def frame(self, i: int) -> bytes:
+        """The body of the i-th record (in seq order), read at its place and checked."""
+        with open(self.log_path, "rb") as f:
+            return recordlog.read_body(f.fileno(), self.index()[i].ref)
+
+    def record(self, i: int, fields: Collection[str] | None = None) -> Any:
+        """The i-th record (in seq order), whole, or only ``fields`` of it (see iter_records)."""
+        entry = self.index()[i]
+        decoder = self._decoder(fields)
+        r = self._decode(decoder, entry, self.frame(i))
+        self._count(decoder, 1)
+        if r is None:
+            raise recordlog.LogFormatError(
+                f"{self.log_path}: the frame at byte {entry.ref.offset} is not record {entry.seq}"
+            )
+        return r
+
+    def iter_records(self, fields: Collection[str] | None = None) -> Iterator[Any]:
+        """Every record, by seq: a ``Record``, or with ``fields`` a struct of only those
+        fields (and ``seq``), every other field skipped unread."""
+        for _entry, _body, r in self.decoded(fields):
+            yield r
+
+    def decoded(self, fields: Collection[str] | None = None) -> Iterator[tuple[Entry, bytes, Any]]:
+        """Each record's place, body and (``fields`` of the) record, by seq. A frame that
+        is not the record indexed there (changed since) is left out, as damage is."""
+        decoder = self._decoder(fields)
+        n = 0
+        try:
+            for entry, body in self.frames():
+                n += 1
+                r = self._decode(decoder, entry, body)
+                if r is not None:
+                    yield entry, body, r
+        finally:
+            self._count(decoder, n)
+
+    @staticmethod
+    def _decode(decoder: msgspec.msgpack.Decoder[Any], entry: Entry, body: bytes) -> Any:
+        try:
+            r = decoder.decode(body)
+        except (msgspec.DecodeError, msgspec.ValidationError):
+            return None
+        return r if r.seq == entry.seq else None
+
     def __iter__(self) -> Iterator[Record]:
-        for body in self.bodies():
-            yield decode_record(body)
+        return self.iter_records()
 
     def records(self) -> list[Record]:
         return list(self)
+
+    def _decoder(self, fields: Collection[str] | None) -> msgspec.msgpack.Decoder[Any]:
+        return partial_decoder(FIELDS if fields is None else fields)
+
+    def _count(self, decoder: msgspec.msgpack.Decoder[Any], n: int) -> None:
+        for name in decoder.type.__struct_fields__:
+            STATS.decoded[self._key, name] += n
 
     def sim_truth(self) -> SimTruth | None:
         path = self.folder / SIM_TRUTH
@@ -197,3 +309,34 @@ class SessionReader:
             v=data[:, 5],
             w=data[:, 6],
         )
+
+
+#: readers ``open_session`` keeps: the sessions a process works on at once
+KEEP_OPEN = 4
+_open: OrderedDict[tuple[object, ...], SessionReader] = OrderedDict()
+_open_lock = threading.Lock()
+
+
+def open_session(folder: Path) -> SessionReader:
+    """A reader of ``folder`` shared by everything in this process that reads it (the
+    ground truth, the methods, the maps), while its log and manifest are unchanged."""
+    folder = session_dir(folder)
+    try:
+        log, man = (folder / RECORDS).stat(), (folder / MANIFEST).stat()
+    except OSError:
+        return SessionReader(folder)  # no log or no manifest: the reader says which
+    key = (
+        str(folder.resolve()),
+        *(log.st_size, log.st_mtime_ns, log.st_ino),
+        *(man.st_size, man.st_mtime_ns, man.st_ino),
+    )
+    with _open_lock:
+        if key in _open:
+            _open.move_to_end(key)
+            return _open[key]
+    reader = SessionReader(folder)
+    with _open_lock:
+        _open[key] = reader
+        while len(_open) > KEEP_OPEN:
+            _open.popitem(last=False)
+    return reader

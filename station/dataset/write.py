@@ -32,16 +32,17 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from shared import recordlog
 from shared.atomic import write_atomic
-from shared.records import ENCODER_CHANNELS, decode_record
-from shared.session import SessionReader
+from shared.records import ENCODER_CHANNELS
+from shared.session import SessionReader, open_session, standard_counts
 from shared.trajectory import Trajectory
 from station.dataset import FORMAT, INDEX, TABLES
 from station.report.collect import ground_truth
 from station.report.tasks import run_methods
 
 _IMU = ("gyro_x", "gyro_y", "gyro_z", "accel_x", "accel_y", "accel_z")
+#: what the tables hold of a record (not its tick times or health)
+_FIELDS = ("t_ns", "late", "camera", "encoders", "imu", "raw_encoders", "raw_imu", "lidar", "drive")
 
 
 @dataclass(frozen=True)
@@ -59,8 +60,7 @@ class Written:
 
 def _records(reader: SessionReader) -> tuple[dict[str, Any], dict[str, list[Any]]]:
     """The per-record columns, and the raw streams' and scans' columns."""
-    channels = list(reader.manifest.encoder_channels) or list(ENCODER_CHANNELS)
-    where = [channels.index(ch) if ch in channels else -1 for ch in ENCODER_CHANNELS]
+    channels = reader.channels
     cols: dict[str, list[Any]] = {
         k: []
         for k in (
@@ -72,14 +72,13 @@ def _records(reader: SessionReader) -> tuple[dict[str, Any], dict[str, list[Any]
         "enc_t": [], "enc": [], "imu_t": [], "imu": [],
         "scan_t_start": [], "scan_t_end": [], "angles": [], "ranges": [],
     }  # fmt: skip
-    for offset, body in recordlog.iter_frames(reader.log_path):
-        r = decode_record(body)
+    counts: list[list[float]] = []
+    for entry, body, r in reader.decoded(fields=_FIELDS):
         cols["seq"].append(r.seq)
         cols["t_ns"].append(r.t_ns)
         cols["late"].append(r.late)
         ok = r.encoders is not None and len(r.encoders.counts) == len(channels)
-        for ch, i in zip(ENCODER_CHANNELS, where, strict=True):
-            cols[ch].append(r.encoders.counts[i] if ok and i >= 0 and r.encoders else math.nan)
+        counts.append(r.encoders.counts if ok else [math.nan] * len(channels))
         imu = [*r.imu.gyro, *r.imu.accel] if r.imu is not None else [math.nan] * 6
         for name, v in zip(_IMU, imu, strict=True):
             cols[name].append(v)
@@ -87,7 +86,7 @@ def _records(reader: SessionReader) -> tuple[dict[str, Any], dict[str, list[Any]
         cols["drive_right"].append(r.drive.right if r.drive is not None else math.nan)
         cam = r.camera
         at = body.find(cam.data) if cam is not None and cam.data else -1
-        cols["frame_offset"].append(offset + recordlog.HEADER.size + at if at >= 0 else None)
+        cols["frame_offset"].append(entry.ref.body_offset + at if at >= 0 else None)
         cols["frame_bytes"].append(len(cam.data) if cam is not None and at >= 0 else None)
         cols["frame_width"].append(cam.width if cam is not None else None)
         cols["frame_height"].append(cam.height if cam is not None else None)
@@ -95,11 +94,7 @@ def _records(reader: SessionReader) -> tuple[dict[str, Any], dict[str, list[Any]
             t, c = r.raw_encoders.as_arrays()
             if len(t) and c.shape[1] == len(channels):
                 raw["enc_t"].append(t)
-                full = np.full((len(t), len(ENCODER_CHANNELS)), np.nan)
-                for j, i in enumerate(where):
-                    if i >= 0:
-                        full[:, j] = c[:, i]
-                raw["enc"].append(full)
+                raw["enc"].append(standard_counts(c, channels))
         if r.raw_imu is not None:
             t, g, a = r.raw_imu.as_arrays()
             if len(t):
@@ -113,6 +108,8 @@ def _records(reader: SessionReader) -> tuple[dict[str, Any], dict[str, list[Any]
             raw["ranges"].append(ranges)
     if not cols["seq"]:
         raise ValueError(f"{reader.folder}: the session has no records")
+    for ch, column in zip(ENCODER_CHANNELS, standard_counts(counts, channels).T, strict=True):
+        cols[ch] = column.tolist()
     return cols, raw
 
 
@@ -155,7 +152,7 @@ def _save(table: pa.Table, path: Path) -> None:
 
 def write_session(folder: Path, root: Path, camera: Path | None, methods: list[str]) -> Written:
     """Write ``folder``'s partition of every table under ``root``."""
-    reader = SessionReader(folder)
+    reader = open_session(folder)
     m = reader.manifest
     cols, raw = _records(reader)
     gt, gt_source, _quality, _g = ground_truth(folder, camera)

@@ -19,9 +19,7 @@ import cv2
 import numpy as np
 import numpy.typing as npt
 
-from shared import recordlog
-from shared.records import decode_record
-from shared.session import SessionReader
+from shared.session import SessionReader, open_session
 from shared.survey import Survey, parse_survey
 
 U8 = npt.NDArray[np.uint8]
@@ -63,19 +61,22 @@ def _decode(data: bytes) -> U8 | None:
 
 
 class SessionFrames:
-    """The camera frames of a session, by record; records without a frame are skipped."""
+    """The camera frames of a session, by record; records without a frame are skipped.
 
-    def __init__(self, folder: Path) -> None:
-        reader = SessionReader(folder)
+    Frame i is read through the session's reader at its place in the log, its
+    record's ``camera`` field alone decoded.
+    """
+
+    def __init__(self, folder: Path | SessionReader) -> None:
+        reader = folder if isinstance(folder, SessionReader) else open_session(folder)
+        self.reader = reader
         self.folder = reader.folder
-        self.name = str(folder)
+        self.name = str(reader.folder)
         self.manifest = reader.manifest
-        self._log = reader.log_path
-        with_frames = [e for e in reader.index() if e.camera]
-        self.refs = [e.ref for e in with_frames]
-        self.record_seq = np.asarray([e.seq for e in with_frames], dtype=np.int64)
-        self.times_ns = np.asarray([e.t_ns for e in with_frames], dtype=np.int64)
-        self._f = open(self._log, "rb")  # noqa: SIM115 (lives as long as the source)
+        index = reader.index()
+        self._records = [k for k, e in enumerate(index) if e.camera]
+        self.record_seq = np.asarray([index[k].seq for k in self._records], dtype=np.int64)
+        self.times_ns = np.asarray([index[k].t_ns for k in self._records], dtype=np.int64)
 
     def survey(self) -> Survey:
         if not self.manifest.survey:
@@ -83,9 +84,9 @@ class SessionFrames:
         return parse_survey(self.manifest.survey, f"{self.folder}/manifest.json: survey")
 
     def jpeg(self, i: int) -> bytes:
-        r = decode_record(recordlog.read_body(self._f.fileno(), self.refs[i]))
-        assert r.camera is not None
-        return r.camera.data
+        camera = self.reader.record(self._records[i], fields=("camera",)).camera
+        assert camera is not None  # the index says this record has a frame
+        return camera.data
 
     def gray(self, i: int) -> U8 | None:
         return _decode(self.jpeg(i))

@@ -150,7 +150,7 @@ def _write_records(
     camera: Intrinsics | None,
     progress: Progress | None,
 ) -> None:
-    channels = list(reader.manifest.encoder_channels)
+    channels = list(reader.channels)
     range_min, range_max = lidar_range(reader.manifest)
     last_drive = None
     for k, rec in enumerate(reader):

@@ -84,7 +84,7 @@ def _tables(
 ) -> dict[str, _Table]:
     reader = SessionReader(folder)
     t0 = reader.manifest.start_ns
-    ch = list(reader.manifest.encoder_channels)
+    ch = list(reader.channels)
 
     def t(ns: int) -> str:
         return f"{(int(ns) - t0) / 1e9:.9f}"

@@ -5,9 +5,9 @@ the encoder counts and IMU values *at the record time* (``encoders.counts``,
 ``imu.gyro``, ``imu.accel``), not the raw high-rate streams. So a session is
 read into a few arrays with one row per record, and everything else in a
 record (LiDAR revolutions, raw samples, camera frames: most of its bytes) is
-never decoded: a slim msgspec struct with only the fields used skips them,
-which makes reading a 30-minute session take a fraction of a second instead
-of several seconds.
+never decoded: the session reader decodes only the fields asked for
+(``SessionReader.iter_records(fields=...)``), which makes reading a 30-minute
+session take a fraction of a second instead of several seconds.
 
 Ground truth is either the simulator's truth (``sim_truth.csv``, the true pose
 at every record of a simulated session) or a file from the overhead camera
@@ -21,16 +21,14 @@ are dropped rather than bridged.
 from __future__ import annotations
 
 import csv
-import math
 from dataclasses import dataclass, replace
 from pathlib import Path
 
-import msgspec
 import numpy as np
 import numpy.typing as npt
 
 from shared.records import ENCODER_CHANNELS
-from shared.session import SessionReader
+from shared.session import SessionReader, open_session, standard_counts
 from shared.trajectory import Trajectory, TrajectoryError, read_tum, wrap_angle
 from station.evaluation import DEFAULT_MAX_DIFF_S, EvaluationError, associate
 
@@ -54,27 +52,6 @@ _IMU_NAMES = ("gyro_x", "gyro_y", "gyro_z", "accel_x", "accel_y", "accel_z")
 
 class LearnedError(ValueError):
     """Data, ground truth or a model the learned odometry cannot use (one line, exit 2)."""
-
-
-class _Enc(msgspec.Struct):
-    counts: list[float]
-
-
-class _Imu(msgspec.Struct):
-    gyro: list[float]
-    accel: list[float]
-
-
-class _SlimRecord(msgspec.Struct):
-    """The fields of ``shared.records.Record`` the networks use; the rest is skipped unread."""
-
-    seq: int
-    t_ns: int
-    encoders: _Enc | None = None
-    imu: _Imu | None = None
-
-
-_slim = msgspec.msgpack.Decoder(_SlimRecord)
 
 
 @dataclass(frozen=True)
@@ -171,26 +148,20 @@ def sensor_inputs(data: SessionData, sensors: str) -> FloatArray:
 
 
 def _read_records(reader: SessionReader) -> tuple[IntArray, IntArray, FloatArray, FloatArray]:
-    channels = list(reader.manifest.encoder_channels) or list(ENCODER_CHANNELS)
-    where = [channels.index(ch) if ch in channels else -1 for ch in ENCODER_CHANNELS]
+    channels = reader.channels
     seq: list[int] = []
     t_ns: list[int] = []
     counts: list[list[float]] = []
     imu: list[list[float]] = []
-    nan4 = [math.nan] * 4
-    nan6 = [math.nan] * 6
-    for body in reader.bodies():
-        try:
-            r = _slim.decode(body)
-        except msgspec.DecodeError as e:
-            raise LearnedError(f"{reader.log_path}: a record does not decode: {e}") from None
+    nan_counts = [np.nan] * len(channels)
+    nan6 = [np.nan] * 6
+    for r in reader.iter_records(fields=("t_ns", "encoders", "imu")):
         seq.append(r.seq)
         t_ns.append(r.t_ns)
         if r.encoders is not None and len(r.encoders.counts) == len(channels):
-            c = r.encoders.counts
-            counts.append([c[i] if i >= 0 else math.nan for i in where])
+            counts.append(r.encoders.counts)
         else:
-            counts.append(nan4)
+            counts.append(nan_counts)
         if r.imu is not None and len(r.imu.gyro) == 3 and len(r.imu.accel) == 3:
             imu.append(r.imu.gyro + r.imu.accel)
         else:
@@ -203,7 +174,7 @@ def _read_records(reader: SessionReader) -> tuple[IntArray, IntArray, FloatArray
     return (
         np.asarray(seq, dtype=np.int64),
         t,
-        np.asarray(counts, dtype=np.float64).reshape(-1, 4),
+        standard_counts(counts, channels),
         np.asarray(imu, dtype=np.float64).reshape(-1, 6),
     )
 
@@ -286,7 +257,7 @@ def load_session_data(
     folder = Path(folder)
     if not folder.is_dir():
         raise FileNotFoundError(f"{folder}: no such session folder")
-    reader = SessionReader(folder)
+    reader = open_session(folder)
     seq, t_ns, counts, imu = _read_records(reader)
     m = reader.manifest
     key = f"{m.id}@{m.wall_clock_start}"

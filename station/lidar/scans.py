@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 import numpy.typing as npt
 
-from shared.session import SessionReader
+from shared.session import open_session
 from shared.trajectory import Trajectory
 
 FloatArray = npt.NDArray[np.float64]
@@ -92,10 +92,10 @@ def session_scans(folder: Path, max_range: float = 8.0) -> list[Scan2D]:
     de-skewing (:mod:`station.lidar.deskew`) brings every beam to that time,
     using the first and last beams' times that each scan keeps.
     ``max_range`` defaults to the simulated LiDAR's (only the grid's clearing
-    of no-return beams uses it).
+    of no-return beams uses it). Only the records' ``lidar`` field is decoded.
     """
     out: list[Scan2D] = []
-    for rec in SessionReader(Path(folder)):
+    for rec in open_session(Path(folder)).iter_records(fields=("lidar",)):
         for s in rec.lidar:
             a, r = s.as_arrays()
             mid = (s.t_start_ns + s.t_end_ns) // 2

@@ -6,12 +6,13 @@ more than the methods), and a source that is not a session folder (a CARMEN
 LiDAR log) only has to fill the same arrays in :func:`load_source`, the one
 place that knows where data comes from.
 
-The LiDAR scans are loaded on first use of :attr:`OdometryInput.scans`: a
-session's scans are read by ``station.lidar.scans.session_scans`` (the one
-converter of recorded revolutions), which costs a second pass over the
-records: measured on a 60 s session, 64 ms to load it and 55 ms more for its
-419 scans with camera frames, 9 ms and 3 ms without. The encoder and IMU
-methods never pay for it.
+The records are read through the process's one reader of the session
+(``shared.session.open_session``), decoding only the fields used here; the
+LiDAR scans are loaded on first use of :attr:`OdometryInput.scans`, by
+``station.lidar.scans.session_scans`` (the one converter of recorded
+revolutions), which decodes only the records' ``lidar`` field: each field of
+a record is decoded once, and the encoder and IMU methods never pay for the
+scans.
 
 A CARMEN log has scans only: its record times are the scan times, its
 ``ODOM`` lines are the scan matcher's initial guesses, and its corrected
@@ -34,8 +35,7 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
-from shared.records import ENCODER_CHANNELS
-from shared.session import SessionReader
+from shared.session import open_session
 from shared.trajectory import Trajectory
 from station.lidar.scans import Scan2D, session_scans
 
@@ -128,11 +128,15 @@ def _sorted_stream(
     return t[order], v[order]
 
 
+#: the record fields the streams come from
+STREAM_FIELDS = ("t_ns", "encoders", "raw_encoders", "raw_imu", "drive")
+
+
 def load_session(folder: Path) -> OdometryInput:
     """Read a session folder into arrays (records without a reading are just skipped)."""
-    reader = SessionReader(folder)
+    reader = open_session(folder)
     m = reader.manifest
-    channels = tuple(m.encoder_channels) or ENCODER_CHANNELS
+    channels = reader.channels
     width = len(channels)
     t_rec: list[int] = []
     enc_t: list[IntArray] = []
@@ -142,7 +146,7 @@ def load_session(folder: Path) -> OdometryInput:
     imu_a: list[FloatArray] = []
     left: list[float] = []
     right: list[float] = []
-    for r in reader:
+    for r in reader.iter_records(fields=STREAM_FIELDS):
         t_rec.append(r.t_ns)
         if r.raw_encoders is not None:
             t, c = r.raw_encoders.as_arrays()

@@ -23,7 +23,7 @@ from typing import Any
 
 import numpy as np
 
-from shared.session import SessionReader
+from shared.session import open_session
 from shared.trajectory import Trajectory
 from station.evaluation import Evaluation, evaluate
 from station.groundtruth.command import load_intrinsics
@@ -64,9 +64,9 @@ Truth = tuple[Trajectory, str, dict[str, Any], GroundTruth | None]  # see ground
 
 def ground_truth(folder: Path, camera: Path | None) -> Truth:
     """The trajectory, where it came from, its quality figures, the camera pipeline's result."""
-    reader = SessionReader(folder)
+    reader = open_session(folder)
     if reader.manifest.counts.frames > 0:
-        src = SessionFrames(folder)
+        src = SessionFrames(reader)
         gt = run_random_access(src, src.survey(), load_intrinsics(camera), Options())
         tr = gt.track
         keep = np.flatnonzero(~np.isnan(tr.x))

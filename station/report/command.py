@@ -11,7 +11,7 @@ from rich.console import Console
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 from rich.table import Table
 
-from shared.session import read_manifest
+from shared.session import open_session, read_manifest
 from station.odometry.methods import METHODS, get_method
 from station.report.collect import summary_row
 from station.report.html import write_report, write_results
@@ -64,6 +64,10 @@ def cmd_process(args: argparse.Namespace) -> int:
     sessions = list(args.sessions)
     for folder in sessions:
         read_manifest(folder)  # not a session folder: one line, before any output is made
+    for folder in sessions:
+        # each log's index is built here, once (workers load it from beside the log), and a
+        # damaged log gets its one warning line from this process, whatever runs the tasks
+        open_session(folder).index()
     methods = list(METHODS)
     if args.methods:
         methods = [get_method(m.strip()).name for m in args.methods.split(",") if m.strip()]

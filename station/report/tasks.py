@@ -23,7 +23,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, NamedTuple
 
-from shared.session import read_manifest
+from shared.session import RECORDS, read_manifest
 from shared.trajectory import Trajectory, write_tum
 from station.evaluation import EvaluationError
 from station.odometry import calibrated as calib
@@ -62,7 +62,7 @@ class Outcome:
 
 def session_input(folder: Path) -> OdometryInput:
     """The session's streams, loaded once per worker while its log is unchanged."""
-    log = folder / "records.log"
+    log = folder / RECORDS
     st = log.stat()
     key = (str(folder.resolve()), st.st_mtime_ns, st.st_size)
     with _lock:
