@@ -40,8 +40,8 @@ def made(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
     root = tmp_path_factory.mktemp("sessions")
     return {
         "cam": _simulate(root / "20240501T100000Z-0001-cam", 3, 2),
-        "nocam": _simulate(root / "20240501T100000Z-0002-nocam", 8, 3, "--no-camera"),
-        "other": _simulate(root / "20240501T100000Z-0003-other", 8, 4, "--no-camera"),
+        "nocam": _simulate(root / "20240501T100000Z-0002-nocam", 5, 3, "--no-camera"),
+        "other": _simulate(root / "20240501T100000Z-0003-other", 3, 4, "--no-camera"),
     }
 
 
