@@ -210,9 +210,12 @@ class SessionReader:
                 STATS.index_builds[self._key] += 1
                 STATS.decoded[self._key, "*"] += len(self._index[0])
                 index_cache.save(self.log_path, *self._index)
-            damage = self._index[1]
+        # checked on every call: a reader shared by two commands in one process
+        # (open_session) still gives each its one warning line
+        damage = self._index[1]
+        if damage.any and _damage_reporter is not None:
             key = self.folder.resolve()
-            if damage.any and _damage_reporter is not None and key not in _reported:
+            if key not in _reported:
                 _reported.add(key)
                 _damage_reporter(self.folder, damage)
         return self._index[0]

@@ -7,6 +7,7 @@ Sessions are made here by ``robotd simulate``; caches are damaged here.
 
 from __future__ import annotations
 
+import json
 import shutil
 from pathlib import Path
 
@@ -40,7 +41,7 @@ def made(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
     root = tmp_path_factory.mktemp("sessions")
     return {
         "cam": _simulate(root / "20240501T100000Z-0001-cam", 3, 2),
-        "nocam": _simulate(root / "20240501T100000Z-0002-nocam", 5, 3, "--no-camera"),
+        "nocam": _simulate(root / "20240501T100000Z-0002-nocam", 8, 3, "--no-camera"),
         "other": _simulate(root / "20240501T100000Z-0003-other", 3, 4, "--no-camera"),
     }
 
@@ -161,9 +162,15 @@ def test_damage_is_reported_the_same_from_the_cache(made: dict[str, Path], tmp_p
         assert index_cache.load(log, cached.manifest.counts.records) is not None
         assert cached.damage == built.damage == _fresh(folder)[1]
         assert cached.damage.to_json() == built.damage.to_json()
+        assert len(lines) == 1  # one warning line per folder, built or loaded
+        shared = open_session(folder)
+        shared.index()
+        report_damage_with(lambda f, d: lines.append(f"{f}: {d.summary()}"))  # a 2nd command
+        open_session(folder).index()
+        open_session(folder).index()
+        assert open_session(folder) is shared and len(lines) == 2  # its own one line
     finally:
         report_damage_with(None)
-    assert len(lines) == 1  # one warning line per folder, built or loaded
 
 
 def test_random_access_and_field_selective_records_equal_the_whole_ones(
@@ -233,8 +240,9 @@ def test_station_process_decodes_each_session_once(
                          "--methods", methods])  # fmt: skip
     assert code == 0, capsys.readouterr().err
     assert STATS.index_builds[key] == 0 and cache.stat().st_ino == inode
-    serial = (out / folder.name / "icp.tum").read_bytes()
-    assert (tmp_path / "pool" / folder.name / "icp.tum").read_bytes() == serial
+    serial = json.loads((out / "results.json").read_text())
+    assert set(serial["sessions"][0]["methods"]) == set(methods.split(","))
+    assert json.loads((tmp_path / "pool" / "results.json").read_text()) == serial
 
 
 def test_open_session_shares_one_reader_until_the_log_changes(
