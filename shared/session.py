@@ -328,10 +328,11 @@ def open_session(folder: Path) -> SessionReader:
         log, man = (folder / RECORDS).stat(), (folder / MANIFEST).stat()
     except OSError:
         return SessionReader(folder)  # no log or no manifest: the reader says which
+    # the folder as given (messages name it so) and the very files, as they are now
     key = (
-        str(folder.resolve()),
-        *(log.st_size, log.st_mtime_ns, log.st_ino),
-        *(man.st_size, man.st_mtime_ns, man.st_ino),
+        str(folder),
+        *(log.st_dev, log.st_ino, log.st_size, log.st_mtime_ns),
+        *(man.st_ino, man.st_size, man.st_mtime_ns),
     )
     with _open_lock:
         if key in _open:

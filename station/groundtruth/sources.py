@@ -71,7 +71,7 @@ class SessionFrames:
         reader = folder if isinstance(folder, SessionReader) else open_session(folder)
         self.reader = reader
         self.folder = reader.folder
-        self.name = str(reader.folder)
+        self.name = str(folder if isinstance(folder, Path) else reader.folder)
         self.manifest = reader.manifest
         index = reader.index()
         self._records = [k for k, e in enumerate(index) if e.camera]
