@@ -12,7 +12,9 @@ For each session (simulated here, or given with --session): the time to
   ``session_scans`` each built the index and decoded every record whole) and
   what it reads now (the cached index, the streams' fields, the scans' field).
 
-Each figure is the best of --repeat runs, in one process, in the same run.
+Each figure is the process's CPU time (the reading is single-threaded, and on a
+shared machine the wall time is mostly waiting for a core), the best of
+--repeat runs, in one process, in the same run.
 
     python bench/session_read.py [--minutes 10] [--camera-seconds 30] [--session DIR]...
 """
@@ -51,9 +53,9 @@ def simulate(out: Path, seconds: float, seed: int, camera: bool) -> Path:
 def best(fn: Callable[[], object], repeat: int) -> float:
     times = []
     for _ in range(repeat):
-        t0 = time.perf_counter()
+        t0 = time.process_time()
         fn()
-        times.append(time.perf_counter() - t0)
+        times.append(time.process_time() - t0)
     return min(times)
 
 
@@ -151,7 +153,7 @@ def main() -> None:
             title = f"{folder.name}: {len(reader)} records, {m.frames} frames, {mb:.1f} MB"
             table = Table(title=title)
             table.add_column("read")
-            table.add_column("ms", justify="right")
+            table.add_column("CPU ms", justify="right")
             table.add_column("vs the same read, whole records", justify="right")
             for name, sec, base in rows(folder, args.repeat):
                 table.add_row(name, f"{sec * 1e3:.1f}", f"{sec / base:.2f}x")
