@@ -6,6 +6,7 @@ Layout of a session folder::
     <id>/records.log      framed records (``shared.recordlog``, ``shared.records``)
     <id>/sim_truth.csv    only for simulated sessions: the simulator's true pose at
                           every record. Simulation truth, never sensor data.
+    <id>/.records.idx     the log's index, made by the first reader (shared.index_cache)
 """
 
 from __future__ import annotations
