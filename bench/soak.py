@@ -199,6 +199,7 @@ class Segment:
     robot_records: int  # what the robot said at stop
     expected: int  # seconds recorded x rate
     kept: int = 0  # readable in the pulled, verified copy
+    framed: int = 0  # of those, records that carry their camera frame
     missing: int = 0
     late_ticks: int = 0
     verified: bool = False
@@ -216,6 +217,7 @@ def pull_and_check(robot: Robot, seg: Segment, dest: Path) -> None:
             reader = SessionReader(Path(r.path))
             seg.verified = v.ok
             seg.kept = reader.damage.records
+            seg.framed = sum(e.camera for e in reader.index())
             seg.missing = reader.damage.missing
             seg.late_ticks = reader.manifest.counts.late_ticks
             c.call("session_delete", id=seg.id)
@@ -301,7 +303,9 @@ def report(
     alive: bool,
 ) -> None:
     t = Table(title=f"soak: {args.minutes:g} min at {RATE_HZ:g} Hz with the camera")
-    for col in ("segment", "expected", "robot wrote", "kept", "missing", "late", "verified"):
+    cols = ("segment", "expected", "robot wrote", "kept", "with frame", "missing", "late")
+    cols += ("verified",)
+    for col in cols:
         t.add_column(col)
     for s in segments:
         t.add_row(
@@ -309,6 +313,7 @@ def report(
             str(s.expected),
             str(s.robot_records),
             str(s.kept),
+            str(s.framed),
             str(s.missing),
             str(s.late_ticks),
             "yes" if s.verified else f"NO {s.note}",
@@ -326,6 +331,8 @@ def report(
     f.add_column("what", style="bold")
     f.add_column("value")
     f.add_row("records kept / robot wrote / expected", f"{kept} / {wrote} / {expected}")
+    framed = sum(s.framed for s in segments)
+    f.add_row("kept records with their frame", f"{framed} of {kept} ({framed / max(kept, 1):.2%})")
     f.add_row("robotd alive at the end", "yes" if alive else "NO")
     f.add_row(
         "late ticks: robotd vs bare loop",
