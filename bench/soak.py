@@ -303,8 +303,8 @@ def report(
     alive: bool,
 ) -> None:
     t = Table(title=f"soak: {args.minutes:g} min at {RATE_HZ:g} Hz with the camera")
-    cols = ("segment", "expected", "robot wrote", "kept", "with frame", "missing", "late")
-    cols += ("verified",)
+    cols = ["segment", "expected", "robot wrote", "kept", "with frame", "missing", "late"]
+    cols.append("verified")
     for col in cols:
         t.add_column(col)
     for s in segments:
