@@ -1,11 +1,12 @@
 """The overhead camera: a USB (UVC) camera through OpenCV's V4L2 backend, or a network stream.
 
-A capture thread owns the ``cv2.VideoCapture``: it opens the camera (and
-reopens it after it vanishes, e.g. a USB cable pulled and replugged), asks
-for the configured format, size, rate, exposure and focus, and then grabs
-continuously, so the kernel's queue (one buffer: ``CAP_PROP_BUFFERSIZE=1``)
-never fills up and ``latest()`` always answers with the newest frame, never
-a stale queued one, however slowly it is called.
+The device runtime (``robot.devices.runtime``) owns the capture thread: it
+opens the camera (and reopens it after it vanishes, e.g. a USB cable pulled
+and replugged); this driver asks for the configured format, size, rate,
+exposure and focus, and then grabs continuously, so the kernel's queue (one
+buffer: ``CAP_PROP_BUFFERSIZE=1``) never fills up and ``latest()`` always
+answers with the newest frame, never a stale queued one, however slowly it is
+called.
 
 Frames are kept as the camera's own JPEG bytes when it delivers MJPEG
 (OpenCV's raw mode: ``CAP_PROP_CONVERT_RGB=0`` on V4L2, ``CAP_PROP_FORMAT=-1``
@@ -34,20 +35,20 @@ import os
 import socket
 import threading
 import time
-from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 from urllib.parse import urlsplit
 
 import cv2
 import numpy as np
 
-from robot.devices.base import DeviceStats, Frame, Health
-from robot.devices.rate import RateMeter
+from robot.devices.base import Frame
+from robot.devices.runtime import DeviceRuntime
 
 if TYPE_CHECKING:
     from robot.config import CameraConfig
+    from robot.devices.backends import BuildContext
 
 log = logging.getLogger(__name__)
 
@@ -92,10 +93,23 @@ class CameraOpenError(Exception):
     pass
 
 
-class V4l2Camera:
+class V4l2Camera(DeviceRuntime[_Source]):
     """The ``Camera`` interface for a V4L2 camera or an MJPEG/RTSP network stream."""
 
     name = "camera"
+    noun = "frames"
+    error_noun = "bad frames"
+    rate_unit = "fps"
+    open_errors = (CameraOpenError, cv2.error)  # OpenCV asserts on some broken devices
+    serve_errors = (cv2.error,)
+    stat_keys = (
+        "passthrough",  # frames kept as the camera's own JPEG
+        "encoded",  # frames encoded here (the camera delivered pixels)
+        "bad_frames",  # empty, truncated or not a JPEG: skipped
+        "untimed",  # delivered from a buffer without a kernel timestamp: skipped
+        "kernel_timestamps",
+        "host_timestamps",
+    )
 
     def __init__(
         self,
@@ -116,8 +130,22 @@ class V4l2Camera:
         now_ns: Callable[[], int] = time.monotonic_ns,
         start: bool = True,
     ) -> None:
+        super().__init__(
+            device,
+            now_ns=now_ns,
+            reconnect_s=reconnect_s,
+            stale_s=stale_s if stale_s is not None else max(1.0, 3 / fps),
+            error_window_s=_ERROR_WINDOW_NS / 1e9,
+            rate_window_s=_RATE_WINDOW_S,
+            expected_hz=fps,
+            # grab() returns within a frame period, or the read / select timeout
+            join_s=read_timeout_s + 2.5,
+        )
         self.device = device
         self.is_url = "://" in device
+        if self.is_url:
+            self.absent_phrase = "no stream at"
+        self.gone_phrase = "disconnected"
         self.width = width
         self.height = height
         self.fps = fps
@@ -132,47 +160,24 @@ class V4l2Camera:
             latency_ms = 1e3 / fps + exposure_ms / 2
         self._latency_ns = round(latency_ms * 1e6)
         self._half_exposure_ns = round(exposure_ms * 1e6 / 2)
-        self._stale_ns = round((stale_s if stale_s is not None else max(1.0, 3 / fps)) * 1e9)
-        self._reconnect_s = reconnect_s
         self._open_timeout_s = open_timeout_s
         self._read_timeout_s = read_timeout_s
-        self._now = now_ns
-        self._lock = threading.Lock()
         self._encode_lock = threading.Lock()
-        self._stop = threading.Event()
-        self.stats = DeviceStats(
-            extra={
-                k: 0
-                for k in (
-                    "connects",
-                    "disconnects",
-                    "passthrough",  # frames kept as the camera's own JPEG
-                    "encoded",  # frames encoded here (the camera delivered pixels)
-                    "bad_frames",  # empty, truncated or not a JPEG: skipped
-                    "untimed",  # delivered from a buffer without a kernel timestamp: skipped
-                    "kernel_timestamps",
-                    "host_timestamps",
-                )
-            }
-        )
         self._seq = 0
         self._newest: _Captured | None = None
         self._frame: Frame | None = None  # the newest frame handed out, for repeated calls
         self._last_t_ns = 0
-        self._connected = False
-        self._ever_connected = False
-        self._connected_ns = 0
-        self._open_error = ""
         self._refused: list[str] = []
         self.mode = ""  # what was negotiated, e.g. "1920x1080 MJPG 30 fps, JPEG passthrough"
-        self._rx_rate = RateMeter(_RATE_WINDOW_S, maxlen=1024)  # frames a second
-        self._error_times: deque[int] = deque(maxlen=256)
-        self._thread = threading.Thread(target=self._run, name=f"camera:{device}", daemon=True)
         if start:
-            self._thread.start()
+            self.start()
 
     @classmethod
-    def from_config(cls, cfg: CameraConfig) -> V4l2Camera:
+    def from_config(
+        cls, cfg: CameraConfig, ctx: BuildContext | None = None, **kw: Any
+    ) -> V4l2Camera:
+        if ctx is not None:
+            kw.setdefault("now_ns", ctx.clock.now_ns)
         return cls(
             cfg.device,
             width=cfg.width,
@@ -182,13 +187,14 @@ class V4l2Camera:
             exposure_ms=cfg.exposure_ms,
             focus=cfg.focus,
             jpeg_quality=cfg.jpeg_quality,
+            **kw,
         )
 
     # -- the Camera interface -----------------------------------------------------------------
 
     def latest(self) -> Frame | None:
         """The newest frame, or None before the first and whenever the camera is lost."""
-        now = self._now()
+        now = self.now_ns()
         with self._lock:
             c = self._newest
             if c is None or not self._connected or now - c.rx_ns > self._stale_ns:
@@ -206,87 +212,32 @@ class V4l2Camera:
                 self._frame = frame
         return frame
 
-    def health(self) -> Health:
-        now = self._now()
+    def problems(self, now_ns: int) -> list[str]:
         with self._lock:
-            if not self._connected:
-                why = self._open_error or "not connected"
-                if not self._ever_connected:
-                    what = "no stream at" if self.is_url else "no device at"
-                    return Health("lost", f"{what} {self.device}: {why}")
-                return Health("lost", f"{self.device} disconnected: {why}")
-            last = self._newest.rx_ns if self._newest is not None else None
-            if last is None or last < self._connected_ns:
-                if now - self._connected_ns > self._stale_ns:
-                    return Health("lost", f"{self.device} is open but sends no frames")
-                return Health("lost", f"no frames from {self.device} yet")
-            if now - last > self._stale_ns:
-                return Health(
-                    "lost", f"no frames from {self.device} for {(now - last) / 1e9:.1f} s"
-                )
-            rate = self._rx_rate.rate(now)
-            settled = now - self._connected_ns > 1.5 * self._rx_rate.window_ns
             refused = list(self._refused)
-            bad = sum(1 for t in self._error_times if now - t < _ERROR_WINDOW_NS)
-        problems = []
-        if refused:
-            problems.append("camera refused " + ", ".join(refused))
-        if settled and rate < 0.8 * self.fps:
-            problems.append(f"{rate:.1f} fps of {self.fps:g}")
-        if bad:
-            problems.append(f"{bad} bad frames in the last {_ERROR_WINDOW_NS // 10**9} s")
-        return Health("degraded", "; ".join(problems)) if problems else Health()
+        return ["camera refused " + ", ".join(refused)] if refused else []
 
-    @property
-    def found(self) -> bool:
-        """Whether the camera has ever been opened (for ``robotd check``)."""
-        return self._ever_connected
+    # -- the runtime's hooks ------------------------------------------------------------------
 
-    def rate_hz(self) -> float:
-        """The achieved frame rate: frames the camera delivered over the last second."""
+    def describe(self, e: BaseException) -> str:
+        return str(e) if isinstance(e, CameraOpenError) else _short(e)
+
+    def on_connect(self, handle: _Source) -> None:
         with self._lock:
-            return self._rx_rate.rate(self._now())
+            self._refused = list(handle.refused)
+            self.mode = handle.mode
+        log.info("camera %s: %s", self.device, handle.mode)
+        if handle.refused:
+            log.warning("camera %s refused %s", self.device, ", ".join(handle.refused))
 
-    def close(self) -> None:
-        self._stop.set()
-        if self._thread.is_alive():
-            # grab() returns within a frame period, or the read / select timeout
-            self._thread.join(timeout=self._read_timeout_s + 2.5)
+    def serve(self, handle: _Source) -> str:
+        return self._capture(handle)
 
-    # -- the capture thread -------------------------------------------------------------------
+    def release(self, handle: _Source) -> None:
+        with contextlib.suppress(Exception):
+            handle.cap.release()
 
-    def _run(self) -> None:
-        while not self._stop.is_set():
-            try:
-                src = self._open()
-            except CameraOpenError as e:
-                with self._lock:
-                    self._open_error = str(e)
-                self._stop.wait(self._reconnect_s)
-                continue
-            except cv2.error as e:  # OpenCV asserts on some broken devices
-                with self._lock:
-                    self._open_error = _short(e)
-                self._stop.wait(self._reconnect_s)
-                continue
-            self._on_connect(src)
-            why = "stopped"
-            try:
-                why = self._capture(src)
-            except cv2.error as e:
-                why = _short(e)
-            finally:
-                with contextlib.suppress(Exception):
-                    src.cap.release()
-                with self._lock:
-                    self._connected = False
-                    self._open_error = why
-                    self.stats.extra["disconnects"] += 1
-            if not self._stop.is_set():
-                log.warning("camera %s lost: %s", self.device, why)
-            self._stop.wait(self._reconnect_s)
-
-    def _open(self) -> _Source:
+    def open(self) -> _Source:
         if self.is_url:
             _probe_tcp(self.device, self._open_timeout_s)
         caps: list[cv2.VideoCapture] = []  # released here if opening fails half-way
@@ -354,27 +305,14 @@ class V4l2Camera:
         how = "JPEG passthrough" if passthrough else "decoded and re-encoded"
         return _Source(cap, False, passthrough, True, f"{w}x{h} {fmt} {fps:g} fps, {how}", refused)
 
-    def _on_connect(self, src: _Source) -> None:
-        with self._lock:
-            self._connected = True
-            self._ever_connected = True
-            self._connected_ns = self._now()
-            self._open_error = ""
-            self._refused = list(src.refused)
-            self.mode = src.mode
-            self.stats.extra["connects"] += 1
-        log.info("camera %s: %s", self.device, src.mode)
-        if src.refused:
-            log.warning("camera %s refused %s", self.device, ", ".join(src.refused))
-
     def _capture(self, src: _Source) -> str:
         """Grab until the camera goes away; returns why it went."""
         cap = src.cap
         failures = 0
-        while not self._stop.is_set():
-            t_call = self._now()
+        while not self.stopping:
+            t_call = self.now_ns()
             ok = cap.grab()
-            rx = self._now()
+            rx = self.now_ns()
             if not ok:
                 if src.is_url:  # FFmpeg's end of stream and read timeout are both sticky
                     if rx - t_call >= 0.9 * self._read_timeout_s * 1e9:
@@ -389,7 +327,7 @@ class V4l2Camera:
                 continue
             failures = 0
             with self._lock:
-                self._rx_rate.add(rx)
+                self.received(rx)
             t_ns = self._capture_time(cap, src, rx, rx - t_call)
             if t_ns is None:
                 continue
@@ -448,16 +386,15 @@ class V4l2Camera:
         with self._encode_lock:
             ok, buf = cv2.imencode(".jpg", c.image, [cv2.IMWRITE_JPEG_QUALITY, self.jpeg_quality])
         if not ok:
-            self._error(self._now())
+            self._error(self.now_ns())
             return None
         self.stats.extra["encoded"] += 1
         return buf.tobytes()
 
     def _error(self, t: int) -> None:
         with self._lock:
-            self.stats.errors += 1
+            self.flag_errors(t)
             self.stats.extra["bad_frames"] += 1
-            self._error_times.append(t)
 
 
 # -- V4L2 controls (not reachable from the emulator: no /dev/video* on CI) ---------------------

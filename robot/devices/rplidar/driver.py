@@ -1,16 +1,16 @@
 """Host driver for a Slamtec RPLIDAR A1/A2 (protocol: ``protocol.py``), over pyserial.
 
-A reader thread owns the port, as for the encoder board: it opens it (and
-reopens it after the unit vanishes, e.g. the USB adapter pulled and
-replugged), asks for the device info and health, starts the motor and a
-standard scan, splits the stream into nodes and assembles whole revolutions
-for ``read()``. Nothing the wire delivers raises out of the thread: garbage,
-nodes with bad check bits and a node cut short are counted and skipped. A
-unit that goes quiet mid-scan (a brown-out reset) gets the scan restarted;
-one that reports a health error gets a RESET, and stays ``lost`` with the
-error code while the error persists. While the unit is lost no scans are
-produced (the sampler's records then carry ``lost`` in their health) - never
-stale revolutions with fresh times.
+The device runtime (``robot.devices.runtime``) owns the port and its reader
+thread, as for the encoder board: it opens it (and reopens it after the unit
+vanishes, e.g. the USB adapter pulled and replugged); this driver asks for the
+device info and health, starts the motor and a standard scan, splits the
+stream into nodes and assembles whole revolutions for ``read()``. Nothing the
+wire delivers raises out of the thread: garbage, nodes with bad check bits and
+a node cut short are counted and skipped. A unit that goes quiet mid-scan (a
+brown-out reset) gets the scan restarted; one that reports a health error gets
+a RESET, and stays ``lost`` with the error code while the error persists.
+While the unit is lost no scans are produced (the sampler's records then carry
+``lost`` in their health) - never stale revolutions with fresh times.
 
 Frame: the RPLIDAR reports angles in degrees, clockwise seen from above,
 from its own 0 mark. Scans carry them counter-clockwise in radians from the
@@ -33,18 +33,15 @@ from __future__ import annotations
 import contextlib
 import errno
 import logging
-import threading
 import time
-from collections import deque
 from collections.abc import Callable
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import serial
 
 from robot.config import LidarConfig
-from robot.devices.base import DeviceStats, Health, Scan
-from robot.devices.rate import RateMeter
+from robot.devices.base import Health, Scan
 from robot.devices.rplidar.protocol import (
     ANGLE_FULL_Q6,
     ANS_DEVHEALTH,
@@ -75,11 +72,12 @@ from robot.devices.rplidar.protocol import (
     request,
     signed_step_q6,
 )
-from robot.devices.serial_errors import describe_serial_error
+from robot.devices.serial_device import SerialDevice, SerialFactory
+
+if TYPE_CHECKING:
+    from robot.devices.backends import BuildContext
 
 log = logging.getLogger(__name__)
-
-SerialFactory = Callable[..., Any]
 
 BITS_PER_BYTE = 10  # 8N1: start bit, 8 data bits, stop bit
 RATE_WINDOW_S = 2.0
@@ -158,10 +156,27 @@ class Revolutions:
         )
 
 
-class Rplidar:
+class Rplidar(SerialDevice):
     """The ``Lidar`` interface for an RPLIDAR A1/A2 on a serial port (standard scan)."""
 
     name = "lidar"
+    noun = "revolution"
+    error_noun = "stream errors"
+    rate_unit = "rev/s"
+    min_rate_fraction = 0.75
+    stat_keys = (
+        "garbage_bytes",
+        "bad_nodes",
+        "resyncs",
+        "partial_nodes",
+        "torn_revolutions",
+        "missed_starts",
+        "discarded_bytes",
+        "scan_starts",
+        "scan_restarts",
+        "resets",
+        "no_answer",
+    )
 
     def __init__(
         self,
@@ -184,43 +199,26 @@ class Rplidar:
         now_ns: Callable[[], int] = time.monotonic_ns,
         start: bool = True,
     ) -> None:
-        self.port = port
-        self.baudrate = baudrate
-        self.expected_hz = rate_hz
-        self._stale_ns = int(stale_s * 1e9)
-        self._reconnect_s = reconnect_s
+        super().__init__(
+            port,
+            baudrate,
+            serial_factory=serial_factory,
+            now_ns=now_ns,
+            reconnect_s=reconnect_s,
+            stale_s=stale_s,
+            error_window_s=error_window_s,
+            rate_window_s=RATE_WINDOW_S,
+            rate_maxlen=256,  # revolutions, by their end
+            expected_hz=rate_hz,
+            join_s=3.0,
+        )
         self._retry_s = retry_s
         self._restart_ns = int(restart_s * 1e9)
         self._answer_timeout_ns = int(answer_timeout_s * 1e9)
         self._reset_wait_s = reset_wait_s
         self._spinup_s = spinup_s
-        self._error_window_ns = int(error_window_s * 1e9)
         self._motor_pwm = motor_pwm
-        self._serial_factory = serial_factory
-        self._now = now_ns
         self._byte_ns = BITS_PER_BYTE * 1e9 / baudrate
-        self._lock = threading.Lock()
-        self._stop = threading.Event()
-        self.stats = DeviceStats(
-            extra={
-                k: 0
-                for k in (
-                    "garbage_bytes",
-                    "bad_nodes",
-                    "resyncs",
-                    "partial_nodes",
-                    "torn_revolutions",
-                    "missed_starts",
-                    "discarded_bytes",
-                    "connects",
-                    "disconnects",
-                    "scan_starts",
-                    "scan_restarts",
-                    "resets",
-                    "no_answer",
-                )
-            }
-        )
         self.info: DeviceInfo | None = None
         self.device_health: DeviceHealth | None = None
         #: False once setting DTR failed: a pty (the emulator) or an adapter without modem lines
@@ -229,22 +227,17 @@ class Rplidar:
         self._revs = Revolutions(round(max_step_deg * 64))
         self._flush_ns = int(flush_s * 1e9)
         self._scans: list[Scan] = []
-        self._connected = False
-        self._ever_connected = False
         self._scanning = False
-        self._open_error = ""
         self._fault = ""  # why the unit is lost although its port is open
-        self._last_rev_rx_ns: int | None = None
         self._last_node_t = 0
-        self._rev_rate = RateMeter(RATE_WINDOW_S, maxlen=256)  # revolutions a second, by end
-        self._error_times: deque[int] = deque(maxlen=1024)
         self._counted = 0
-        self._thread = threading.Thread(target=self._run, name=f"lidar:{port}", daemon=True)
         if start:
-            self._thread.start()
+            self.start()
 
     @classmethod
-    def from_config(cls, cfg: LidarConfig, **kw: Any) -> Rplidar:
+    def from_config(cls, cfg: LidarConfig, ctx: BuildContext | None = None, **kw: Any) -> Rplidar:
+        if ctx is not None:
+            kw.setdefault("now_ns", ctx.clock.now_ns)
         return cls(cfg.port, cfg.baudrate, rate_hz=cfg.rate_hz, **kw)
 
     # -- the Lidar interface ------------------------------------------------------------------
@@ -254,50 +247,17 @@ class Rplidar:
             scans, self._scans = self._scans, []
         return scans
 
-    def health(self) -> Health:
-        now = self._now()
+    def connected_health(self, now_ns: int) -> Health | None:
         with self._lock:
-            if not self._connected:
-                why = self._open_error or "not connected"
-                if not self._ever_connected:
-                    return Health("lost", f"no device at {self.port}: {why}")
-                return Health("lost", f"{self.port} vanished: {why}")
             if self._fault:
                 return Health("lost", self._fault)
-            last = self._last_rev_rx_ns
-            if last is None:
-                what = "scan starting" if not self._scanning else "motor spinning up?"
-                return Health("lost", f"no revolution from {self.port} yet ({what})")
-            if now - last > self._stale_ns:
-                return Health(
-                    "lost", f"no revolution from {self.port} for {(now - last) / 1e9:.1f} s"
-                )
-            recent_errors = sum(1 for t in self._error_times if now - t < self._error_window_ns)
-            rate = self._rev_rate.rate(now)
-            dev = self.device_health
+        return None
+
+    def problems(self, now_ns: int) -> list[str]:
+        dev = self.device_health
         if dev is not None and dev.status == STATUS_WARNING:
-            return Health("degraded", f"RPLIDAR health warning (error code 0x{dev.error_code:04x})")
-        if recent_errors:
-            return Health("degraded", f"{recent_errors} stream errors in the last seconds")
-        if rate and rate < 0.75 * self.expected_hz:
-            return Health("degraded", f"{rate:.1f} rev/s of {self.expected_hz:.1f} expected")
-        return Health()
-
-    @property
-    def found(self) -> bool:
-        """Whether the port has ever been opened (for ``robotd check``)."""
-        return self._ever_connected
-
-    def rate_hz(self) -> float:
-        """Revolutions per second over the last two seconds."""
-        with self._lock:
-            return self._rev_rate.rate(self._now())
-
-    def close(self) -> None:
-        """Stop the scan and the motor and close the port (the reader thread does it)."""
-        self._stop.set()
-        if self._thread.is_alive():
-            self._thread.join(timeout=3.0)
+            return [f"RPLIDAR health warning (error code 0x{dev.error_code:04x})"]
+        return []
 
     # -- the receive path (public so tests can drive it without a port) -----------------------
 
@@ -317,8 +277,7 @@ class Rplidar:
             if done:
                 self._scans += done
                 self.stats.samples += len(done)
-                self._rev_rate.extend(s.t_end_ns for s in done)
-                self._last_rev_rx_ns = rx_ns
+                self.received(rx_ns, [s.t_end_ns for s in done])
             self._count_errors_locked(rx_ns)
 
     def quiet(self, silent_ns: int, now_ns: int) -> None:
@@ -343,51 +302,25 @@ class Rplidar:
         x["missed_starts"] = r.missed_starts
         total = s.bad_nodes + s.resyncs + s.partial_nodes + r.torn + r.missed_starts
         if total > self._counted:
-            self.stats.errors += total - self._counted
-            self._error_times.extend([now_ns] * min(total - self._counted, 64))
+            self.flag_errors(now_ns, total - self._counted)
             self._counted = total
 
-    # -- the reader thread --------------------------------------------------------------------
+    # -- the runtime's hooks ------------------------------------------------------------------
 
-    def _run(self) -> None:
-        while not self._stop.is_set():
-            try:
-                ser = self._serial_factory(self.port, self.baudrate, timeout=0.05)
-            except (serial.SerialException, OSError, ValueError) as e:
-                with self._lock:
-                    self._open_error = describe_serial_error(e)
-                self._stop.wait(self._reconnect_s)
-                continue
-            self._on_connect()
-            try:
-                self._serve(ser)
-            except (serial.SerialException, OSError, TypeError) as e:
-                # pyserial raises TypeError from in_waiting on some closed-port races
-                log.warning("RPLIDAR on %s lost: %s", self.port, describe_serial_error(e))
-                with self._lock:
-                    self._open_error = describe_serial_error(e)
-            finally:
-                self._shutdown(ser)
-                self._revs.reset(count=False)  # the loss is the disconnect, not a torn revolution
-                with self._lock:
-                    if self._connected:
-                        self.stats.extra["disconnects"] += 1
-                    self._connected = False
-                    self._scanning = False
-            self._stop.wait(self._reconnect_s)
-
-    def _on_connect(self) -> None:
+    def on_connect(self, handle: Any) -> None:
         with self._lock:
-            self._connected = True
-            self._ever_connected = True
-            self._open_error = ""
             self._fault = ""
-            self._last_rev_rx_ns = None
-            self.stats.extra["connects"] += 1
 
-    def _serve(self, ser: Any) -> None:
+    def release(self, handle: Any) -> None:
+        self._shutdown(handle)
+        self._revs.reset(count=False)  # the loss is the disconnect, not a torn revolution
+        with self._lock:
+            self._scanning = False
+
+    def serve(self, handle: Any) -> str:
         """Start a scan and stream it; start again when the unit goes quiet. Raises on port loss."""
-        while not self._stop.is_set():
+        ser = handle
+        while not self.stopping:
             try:
                 rest = self._start_scan(ser)
             except (_NoAnswer, _DeviceFault, ProtocolError) as e:
@@ -396,9 +329,10 @@ class Rplidar:
                 log.warning("RPLIDAR on %s: %s", self.port, e)
                 with self._lock:
                     self._fault = str(e)
-                self._stop.wait(self._retry_s)
+                self.sleep(self._retry_s)
                 continue
             self._stream_scan(ser, rest)
+        return "closed"
 
     def _start_scan(self, ser: Any) -> bytes:
         """STOP, GET_INFO, GET_HEALTH (RESET on an error), motor on, SCAN; returns bytes after
@@ -414,7 +348,7 @@ class Rplidar:
             )
             ser.write(request(CMD_RESET))
             self.stats.extra["resets"] += 1
-            self._stop.wait(self._reset_wait_s)
+            self.sleep(self._reset_wait_s)
             self._discard(ser, 0.05)  # the boot banner
             health = DeviceHealth.decode(
                 self._query(ser, CMD_GET_HEALTH, ANS_DEVHEALTH, HEALTH_LEN)
@@ -427,7 +361,7 @@ class Rplidar:
             )
         self._motor(ser, on=True)
         if self._spinup_s:
-            self._stop.wait(self._spinup_s)  # the SDK waits 500 ms after starting the motor
+            self.sleep(self._spinup_s)  # the SDK waits 500 ms after starting the motor
         ser.write(request(CMD_SCAN))
         desc, rest = self._descriptor(ser, "SCAN")
         if (desc.size, desc.mode, desc.type) != (NODE_LEN, MODE_MULTI, ANS_MEASUREMENT):
@@ -437,7 +371,7 @@ class Rplidar:
         with self._lock:
             self._scanning = True
             self._fault = ""
-            self._rev_rate.clear()  # the rate is of this scan, not across the gap before it
+            self.reset_rate()  # the rate is of this scan, not across the gap before it
             self.stats.extra["scan_starts"] += 1
         log.info("%s on %s: scanning", self.info, self.port)
         return rest
@@ -445,11 +379,11 @@ class Rplidar:
     def _stream_scan(self, ser: Any, rest: bytes) -> None:
         """Read nodes until closed, or until the unit has been quiet for restart_s."""
         if rest:
-            self.feed(rest, self._now())
-        last_data = self._now()
-        while not self._stop.is_set():
+            self.feed(rest, self.now_ns())
+        last_data = self.now_ns()
+        while not self.stopping:
             data = ser.read(max(1, ser.in_waiting))
-            now = self._now()
+            now = self.now_ns()
             if data:
                 self.feed(data, now)
                 last_data = now
@@ -471,18 +405,18 @@ class Rplidar:
         desc, data = self._descriptor(ser, name)
         if (desc.type, desc.size, desc.mode) != (answer_type, size, MODE_SINGLE):
             raise ProtocolError(f"{name} answered with {desc}")
-        deadline = self._now() + self._answer_timeout_ns
+        deadline = self.now_ns() + self._answer_timeout_ns
         while len(data) < size:
-            if self._now() > deadline:
+            if self.now_ns() > deadline:
                 raise _NoAnswer(f"{name} answer from {self.port} cut short")
             data += ser.read(size - len(data))
         return data[:size]
 
     def _descriptor(self, ser: Any, name: str) -> tuple[Descriptor, bytes]:
         """Wait for an answer descriptor; returns it and whatever came after it."""
-        deadline = self._now() + self._answer_timeout_ns
+        deadline = self.now_ns() + self._answer_timeout_ns
         buf = b""
-        while self._now() < deadline and not self._stop.is_set():
+        while self.now_ns() < deadline and not self.stopping:
             buf += ser.read(max(1, ser.in_waiting))
             k = find_descriptor(buf)
             if k < 0:
@@ -498,8 +432,8 @@ class Rplidar:
         )
 
     def _discard(self, ser: Any, seconds: float) -> None:
-        deadline = self._now() + int(seconds * 1e9)
-        while self._now() < deadline:
+        deadline = self.now_ns() + int(seconds * 1e9)
+        while self.now_ns() < deadline:
             self.stats.extra["discarded_bytes"] += len(ser.read(max(1, ser.in_waiting)))
 
     def _motor(self, ser: Any, *, on: bool) -> None:
