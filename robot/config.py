@@ -105,6 +105,9 @@ class DevicesConfig(_Strict):
     camera: CameraConfig = msgspec.field(default_factory=CameraConfig)
     motors: MotorsConfig = msgspec.field(default_factory=MotorsConfig)
     lidar: LidarConfig = msgspec.field(default_factory=LidarConfig)
+    #: kinds beyond the five, by kind: ``[devices.<kind>]`` sections that the backend table
+    #: (``robot.devices.backends``) knows, each validated by its backend's own ``Config``
+    extra: dict[str, Any] = msgspec.field(default_factory=dict)
 
 
 class SimRobotConfig(_Strict):
@@ -220,7 +223,8 @@ class ConfigError(ValueError):
 _PATH_RE = re.compile(r" - at `\$\.?(.*)`$")
 
 
-def _explain(source: str, err: msgspec.ValidationError) -> str:
+def _explain(source: str, err: msgspec.ValidationError, prefix: str = "") -> str:
+    """One line: the file, the dotted key (under ``prefix``) and msgspec's complaint."""
     msg = str(err)
     key = ""
     m = _PATH_RE.search(msg)
@@ -231,14 +235,48 @@ def _explain(source: str, err: msgspec.ValidationError) -> str:
     if unknown:
         key = f"{key}.{unknown.group(1)}" if key else unknown.group(1)
         msg = "unknown key"
+    if prefix:
+        key = f"{prefix}.{key}" if key else prefix
     return f"{source}: {key or '(top level)'}: {msg}"
 
 
+def _extra_devices(data: dict[str, Any], source: str) -> dict[str, Any]:
+    """Take the ``[devices.<kind>]`` sections of kinds beyond the five out of ``data`` and
+    validate each with its backend's config type from the backend table."""
+    from robot.devices import backends
+
+    devices = data.get("devices")
+    if not isinstance(devices, dict):
+        return {}
+    out: dict[str, Any] = {}
+    for kind in [k for k in devices if k not in backends.BUILTIN_KINDS]:
+        raw = devices.pop(kind)
+        where = f"{source}: devices.{kind}"
+        if kind not in backends.kinds():
+            raise ConfigError(f"{where}: unknown key")
+        if not isinstance(raw, dict) or not isinstance(raw.get("backend"), str):
+            raise ConfigError(f"{where}: a table with a `backend` key (a name) is needed")
+        try:
+            cfg_type = backends.extra_config_type(kind, raw["backend"])
+        except KeyError as e:
+            raise ConfigError(f"{where}.backend: {e.args[0]}") from None
+        try:
+            out[kind] = msgspec.convert(raw, type=cfg_type)
+        except msgspec.ValidationError as e:
+            raise ConfigError(_explain(source, e, f"devices.{kind}")) from None
+    return out
+
+
 def config_from_dict(data: dict[str, Any], source: str = "<config>") -> Config:
+    data = {**data}
+    if isinstance(data.get("devices"), dict):
+        data["devices"] = {**data["devices"]}
+    extra = _extra_devices(data, source)
     try:
         cfg = msgspec.convert(data, type=Config)
     except msgspec.ValidationError as e:
         raise ConfigError(_explain(source, e)) from None
+    cfg.devices.extra = extra
     if cfg.session.rate_hz > cfg.devices.camera.fps and cfg.devices.camera.backend != "none":
         raise ConfigError(
             f"{source}: session.rate_hz: {cfg.session.rate_hz} Hz is faster than the camera's "
@@ -280,4 +318,5 @@ def load_config(path: Path | None, *, overrides: dict[str, Any] | None = None) -
 
 def config_to_dict(cfg: Config) -> dict[str, Any]:
     out: dict[str, Any] = msgspec.to_builtins(cfg)
+    out["devices"].update(out["devices"].pop("extra"))  # back where the file has them
     return out

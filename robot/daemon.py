@@ -120,6 +120,7 @@ class Daemon:
             camera=rig.camera,
             lidar=rig.lidar,
             drive_state=self.arbiter.state,
+            extras=rig.extras,
         )
         self.rates: dict[str, float] = {}
         self._camera_seq: tuple[int, int] | None = None  # (time, newest frame seq)

@@ -15,15 +15,16 @@ in the record says why).
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 
 import numpy as np
 import numpy.typing as npt
 
-from robot.devices.base import Camera, Device, Encoders, Frame, Imu, Lidar
+from robot.devices.base import Camera, Device, Encoders, Frame, Imu, Lidar, Probe
 from shared.reading_at import reading_at
 from shared.records import (
     CameraFrame,
+    DeviceSamples,
     DriveState,
     EncoderReading,
     ImuReading,
@@ -32,6 +33,7 @@ from shared.records import (
     RawImu,
     Record,
     pack_f4,
+    pack_f8,
     pack_i8,
 )
 
@@ -82,6 +84,7 @@ class Sampler:
         camera: Camera | None,
         lidar: Lidar | None,
         drive_state: Callable[[], DriveState | None],
+        extras: Mapping[str, Probe] | None = None,
     ) -> None:
         self.encoders = encoders
         self.imu = imu
@@ -96,7 +99,12 @@ class Sampler:
         self.latest_scan: LidarScan | None = None
         #: samples seen per stream since start, for the achieved rates in telemetry
         self.sample_counts = {"encoders": 0, "imu": 0, "lidar": 0}
+        #: device kinds beyond the five, each a stream kept raw in the records' ``extras``
+        self.extras = dict(extras or {})
+        self._extra = {k: _Stream(len(d.fields)) for k, d in self.extras.items()}
+        self.sample_counts.update({k: 0 for k in self.extras})
         self.devices: list[Device] = [d for d in (encoders, imu, camera, lidar) if d is not None]
+        self.devices += self.extras.values()
 
     def poll(self) -> None:
         """Drain every stream into the sampler's buffers."""
@@ -118,12 +126,18 @@ class Sampler:
                     ranges=pack_f4(s.ranges),
                 )
                 self._scans.append(self.latest_scan)
+        for kind, dev in self.extras.items():
+            x = dev.read()
+            self._extra[kind].add(x.t_ns, x.values)
+            self.sample_counts[kind] += len(x.t_ns)
 
     def discard_until(self, t_ns: int) -> None:
         """Forget samples up to t_ns (before a session's first record)."""
         self.poll()
         self._enc.take_until(t_ns)
         self._imu.take_until(t_ns)
+        for stream in self._extra.values():
+            stream.take_until(t_ns)
         self._scans = [s for s in self._scans if s.t_end_ns > t_ns]
 
     def streams_reached(self, t_ns: int) -> bool:
@@ -164,6 +178,11 @@ class Sampler:
             raw_imu = RawImu(t_ns=pack_i8(it), gyro=pack_f4(iv[:, :3]), accel=pack_f4(iv[:, 3:]))
         scans = [s for s in self._scans if s.t_end_ns <= t]
         self._scans = [s for s in self._scans if s.t_end_ns > t]
+        extras = {}
+        for kind, stream in self._extra.items():
+            xt, xv = stream.take_until(t)
+            fields = list(self.extras[kind].fields)
+            extras[kind] = DeviceSamples(fields=fields, t_ns=pack_i8(xt), values=pack_f8(xv))
         camera = None
         if frame is not None:
             camera = CameraFrame(
@@ -188,4 +207,5 @@ class Sampler:
             lidar=scans,
             drive=self._drive_state(),
             health={d.name: str(d.health()) for d in self.devices},
+            extras=extras,
         )

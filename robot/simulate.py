@@ -46,6 +46,7 @@ def simulate(
         camera=rig.camera,
         lidar=rig.lidar,
         drive_state=arbiter.state,
+        extras=rig.extras,
     )
     rate = cfg.session.rate_hz
     period_ns = round(1e9 / rate)

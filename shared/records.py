@@ -94,6 +94,20 @@ class LidarScan(msgspec.Struct, frozen=True):
         return a, r
 
 
+class DeviceSamples(msgspec.Struct, frozen=True):
+    """Raw samples since the previous record of a device kind without a field of its own
+    (one added through the robot's backend table): t_ns (n) int64, values (n x fields) float64."""
+
+    fields: list[str]
+    t_ns: bytes
+    values: bytes
+
+    def as_arrays(self) -> tuple[IntArray, FloatArray]:
+        t = np.frombuffer(self.t_ns, dtype="<i8")
+        v = np.frombuffer(self.values, dtype="<f8").reshape(len(t), len(self.fields))
+        return t, v
+
+
 class DriveState(msgspec.Struct, frozen=True):
     """The drive arbiter's state in effect at the record time."""
 
@@ -123,6 +137,8 @@ class Record(msgspec.Struct, frozen=True):
     drive: DriveState | None = None
     #: device name -> "ok" | "degraded: why" | "lost: why"
     health: dict[str, str] = {}
+    #: device kind -> its raw samples, for kinds beyond the five (absent in older logs)
+    extras: dict[str, DeviceSamples] = {}
 
 
 _encoder = msgspec.msgpack.Encoder()
@@ -139,6 +155,10 @@ def decode_record(body: bytes | memoryview) -> Record:
 
 def pack_i8(values: npt.ArrayLike) -> bytes:
     return np.ascontiguousarray(values, dtype="<i8").tobytes()
+
+
+def pack_f8(values: npt.ArrayLike) -> bytes:
+    return np.ascontiguousarray(values, dtype="<f8").tobytes()
 
 
 def pack_f4(values: npt.ArrayLike) -> bytes:

@@ -13,7 +13,7 @@ was captured since the previous call, oldest first.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Literal, Protocol
+from typing import Literal, Protocol, runtime_checkable
 
 import numpy as np
 import numpy.typing as npt
@@ -81,6 +81,40 @@ class Device(Protocol):
     def close(self) -> None: ...
 
 
+@dataclass(frozen=True)
+class CheckHints:
+    """What ``robotd check`` suggests for a device that is absent, denied or silent."""
+
+    absent: str = "is it plugged in?"
+    group: str = ""  # the group that grants access to its port, bus or node
+    silent: str = ""  # open but sending nothing
+
+
+@runtime_checkable
+class Inspectable(Protocol):
+    """What ``robotd check`` reads of a real device, beside ``Device``."""
+
+    where: str  # its port or address, for tables and messages
+    stats: DeviceStats
+    hints: CheckHints
+
+    @property
+    def found(self) -> bool:
+        """Whether it has ever been opened."""
+        ...
+
+    def rate_hz(self) -> float:
+        """What it delivers a second now (0 for a device that delivers nothing)."""
+        ...
+
+
+@runtime_checkable
+class Drainable(Protocol):
+    """A stream: ``read()`` returns what was captured since the previous call."""
+
+    def read(self) -> object: ...
+
+
 class Encoders(Device, Protocol):
     channels: tuple[str, ...]
 
@@ -104,6 +138,23 @@ class Lidar(Device, Protocol):
     def read(self) -> list[Scan]:
         """Whole revolutions completed since the previous call."""
         ...
+
+
+@dataclass(frozen=True)
+class SampleBatch:
+    """Readings of a device kind of its own: t_ns (n,), values (n, len(fields))."""
+
+    t_ns: npt.NDArray[np.int64]
+    values: npt.NDArray[np.float64]
+
+
+class Probe(Device, Protocol):
+    """A device kind beyond the five (added by one file and one line of the backend table):
+    fixed-width readings, drained like the other streams, kept raw in each record."""
+
+    fields: tuple[str, ...]
+
+    def read(self) -> SampleBatch: ...
 
 
 class Motors(Device, Protocol):

@@ -1,6 +1,6 @@
 """``robotd check``: open every configured device, read for a while, say what to fix.
 
-Every device is opened the way the daemon opens it (``robot.devices.factory``)
+Every device is opened the way the daemon opens it (``robot.devices.backends``)
 and read concurrently for a few seconds, so a board that enumerates but never
 streams, or an IMU that answers but is slow, shows up too, not only an absent
 one. Nothing here may end in a traceback: a failure to open is a row in the
@@ -12,10 +12,11 @@ from __future__ import annotations
 import contextlib
 import time
 from dataclasses import dataclass
-from typing import Any
 
+from robot.clock import MonotonicClock
 from robot.config import Config
-from robot.devices import factory
+from robot.devices import backends
+from robot.devices.base import CheckHints, Device, Drainable, Inspectable
 
 
 @dataclass
@@ -33,119 +34,59 @@ class CheckRow:
         return self.state in ("ok", "simulated")
 
 
-_HINTS = {
-    "encoders": "is the encoder board plugged in?",
-    "lidar": "is the RPLIDAR's USB adapter plugged in?",
-    "imu": "check the MPU-6050's wiring (SDA, SCL, 3V3, GND) and its AD0 pin (0x68 or 0x69)",
-    "motors": "check the PCA9685's wiring and its address jumpers",
-    "camera": "is the camera plugged in?",
-}
-
-
-def _fix(kind: str, where: str, state: str, reason: str, found: bool) -> str:
+def _fix(where: str, state: str, reason: str, found: bool, hints: CheckHints) -> str:
     if state == "ok":
         return ""
     r = reason.lower()
-    if "permission" in r:
-        group = (
-            "dialout" if kind in ("encoders", "lidar") else ("video" if kind == "camera" else "i2c")
-        )
-        return f"permission denied on {where}: add the daemon's user to the {group} group"
+    if "permission" in r and hints.group:
+        return f"permission denied on {where}: add the daemon's user to the {hints.group} group"
     if "no i2c bus" in r:
         return f"{reason}: enable I2C (raspi-config, or dtparam=i2c_arm=on) or fix `bus`"
     if not found:
-        return f"no device at {where}: {_HINTS[kind]}"
-    if kind == "encoders" and "no packets" in r:
-        return (
-            f"{where} is open but silent: flash firmware/encoder_board/main.py (docs/hardware.md)"
-        )
+        return f"no device at {where}: {hints.absent}"
+    if hints.silent and r.startswith("no ") and where.lower() in r:
+        return f"{where} is open but silent: {hints.silent}"
     return reason
 
 
+def _row(kind: str, dev: Device) -> CheckRow:
+    h = dev.health()
+    if not isinstance(dev, Inspectable):  # a device without the check's interface: its health
+        return CheckRow(kind, "-", True, h.state, 0.0, 0, "" if h.state == "ok" else h.reason)
+    found = dev.found
+    fix = _fix(dev.where, h.state, h.reason, found, dev.hints)
+    return CheckRow(kind, dev.where, found, h.state, dev.rate_hz(), dev.stats.errors, fix)
+
+
 def check_devices(cfg: Config, seconds: float = 3.0) -> list[CheckRow]:
-    d = cfg.devices
-    configs: dict[str, Any] = {
-        "encoders": d.encoders,
-        "imu": d.imu,
-        "motors": d.motors,
-        "camera": d.camera,
-        "lidar": d.lidar,
-    }
+    """Open every configured real device as the rig would, stream for ``seconds``, one row each."""
+    ctx = backends.BuildContext(cfg, MonotonicClock())
     rows: dict[str, CheckRow] = {}
-    opened: dict[str, Any] = {}
-    counts: dict[str, int] = {}
-    for kind, c in configs.items():
-        where = factory.where(kind, c)
-        if c.backend == "none":
-            continue
-        if c.backend == "sim":
+    opened: dict[str, Device] = {}
+    order = []
+    for kind, backend, sec in backends.configured(cfg):
+        order.append(kind)
+        if backend == "sim":
             rows[kind] = CheckRow(kind, "(simulated)", True, "simulated", 0.0, 0, "")
             continue
         try:
-            opened[kind] = getattr(factory, kind)(c)
-            counts[kind] = 0
+            opened[kind] = backends.build(kind, backend, sec, ctx)
         except Exception as e:
-            rows[kind] = CheckRow(kind, where, False, "lost", 0.0, 0, f"{where}: {e}")
-    t0 = time.monotonic()
-    frames: dict[str, set[int]] = {}
-    stamps: dict[str, list[int]] = {}  # capture times of the streams' samples
+            rows[kind] = CheckRow(kind, "-", False, "lost", 0.0, 0, str(e))
     try:
+        t0 = time.monotonic()
         while time.monotonic() - t0 < seconds:
-            for kind, dev in opened.items():
-                try:
-                    if kind == "camera":
-                        f = dev.latest()
-                        if f is not None:
-                            frames.setdefault(kind, set()).add(f.seq)
-                    elif kind == "lidar":
-                        counts[kind] += len(dev.read())
-                    elif kind in ("encoders", "imu"):
-                        t_ns = dev.read().t_ns
-                        counts[kind] += len(t_ns)
-                        stamps.setdefault(kind, []).extend(t_ns.tolist())
-                except Exception:
-                    pass
+            for dev in opened.values():
+                if isinstance(dev, Drainable):
+                    with contextlib.suppress(Exception):
+                        dev.read()  # as the sampler would: a stream's queue stays short
             time.sleep(0.05)
-        elapsed = time.monotonic() - t0
-        for kind, dev in opened.items():
-            where = factory.where(kind, configs[kind])
-            h = dev.health()
-            n = len(frames.get(kind, ())) if kind == "camera" else counts[kind]
-            stats = getattr(dev, "stats", None)
-            errors = int(getattr(stats, "errors", 0)) if stats is not None else 0
-            found = bool(getattr(dev, "found", n > 0 or h.state != "lost"))
-            rate = n / elapsed if kind != "motors" else 0.0
-            if kind in ("camera", "lidar") and hasattr(dev, "rate_hz"):
-                # their own figure: polled every 50 ms, distinct frames undercount a 30 fps
-                # camera, and a LiDAR's count over the check includes its motor's spin-up
-                rate = float(dev.rate_hz())
-            elif kind in stamps:
-                # the stream's rate over its last second: not diluted by a start-up (the
-                # IMU's standstill calibration takes the first seconds)
-                rate = _recent_rate(stamps[kind])
-            rows[kind] = CheckRow(
-                kind,
-                where,
-                found,
-                h.state,
-                rate,
-                errors,
-                _fix(kind, where, h.state, h.reason, found),
-            )
+        rows.update({kind: _row(kind, dev) for kind, dev in opened.items()})
     finally:
         for dev in opened.values():
             with contextlib.suppress(Exception):
                 dev.close()
-    return [rows[k] for k in configs if k in rows]
-
-
-def _recent_rate(t_ns: list[int], window_ns: int = 1_000_000_000) -> float:
-    if not t_ns:
-        return 0.0
-    recent = [t for t in t_ns if t >= t_ns[-1] - window_ns]
-    if len(recent) < 2 or recent[-1] == recent[0]:
-        return 0.0
-    return (len(recent) - 1) * 1e9 / (recent[-1] - recent[0])
+    return [rows[k] for k in order]
 
 
 def format_table(rows: list[CheckRow]) -> str:

@@ -26,7 +26,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from robot.config import ImuConfig
-from robot.devices.base import Health, ImuBatch
+from robot.devices.base import CheckHints, Health, ImuBatch
 from robot.devices.i2c import BusFactory, I2cBus, describe_error, open_bus
 from robot.devices.runtime import DeviceRuntime
 
@@ -60,6 +60,9 @@ def _s16(hi: int, lo: int) -> int:
 
 class Mpu6050(DeviceRuntime[I2cBus]):
     name = "imu"
+    hints = CheckHints(
+        "check the MPU-6050's wiring (SDA, SCL, 3V3, GND) and its AD0 pin (0x68 or 0x69)", "i2c"
+    )
     open_errors = (OSError, ImuError)
     stat_keys = ("reinits",)
 

@@ -23,10 +23,14 @@ import logging
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 from robot.config import MotorsConfig
-from robot.devices.base import DeviceStats, Health
+from robot.devices.base import CheckHints, DeviceStats, Health
 from robot.devices.i2c import BusFactory, I2cBus, describe_error, open_bus
+
+if TYPE_CHECKING:
+    from robot.devices.backends import BuildContext
 
 log = logging.getLogger(__name__)
 
@@ -61,6 +65,7 @@ class Channel:
 
 class Pca9685Motors:
     name = "motors"
+    hints = CheckHints("check the PCA9685's wiring and its address jumpers", "i2c")
 
     def __init__(
         self,
@@ -78,6 +83,7 @@ class Pca9685Motors:
     ) -> None:
         self.bus_number = bus
         self.address = address
+        self.where = f"i2c-{bus} 0x{address:02x}"
         self.left, self.right = left, right
         self.max_track_speed = max_track_speed
         self.neutral_us = neutral_us
@@ -100,7 +106,9 @@ class Pca9685Motors:
         self._try_open()
 
     @classmethod
-    def from_config(cls, cfg: MotorsConfig, **kw: object) -> Pca9685Motors:
+    def from_config(
+        cls, cfg: MotorsConfig, ctx: BuildContext | None = None, **kw: object
+    ) -> Pca9685Motors:
         return cls(
             cfg.bus,
             cfg.address,
@@ -192,6 +200,9 @@ class Pca9685Motors:
             self._write(self.pulse_us(0.0, self.left), self.pulse_us(0.0, self.right))
         except OSError as e:
             self._fail(e)
+
+    def rate_hz(self) -> float:
+        return 0.0  # it delivers nothing: set-points go out when the arbiter sends them
 
     def health(self) -> Health:
         if self._bus is None:

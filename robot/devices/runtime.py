@@ -28,7 +28,7 @@ from collections import deque
 from collections.abc import Callable
 from typing import ClassVar, Generic, TypeVar
 
-from robot.devices.base import DeviceStats, Health
+from robot.devices.base import CheckHints, DeviceStats, Health
 from robot.devices.rate import RateMeter
 
 log = logging.getLogger(__name__)
@@ -43,6 +43,7 @@ class DeviceRuntime(ABC, Generic[H]):
     """A device behind a reconnecting reader thread. See the module doc for the contract."""
 
     name: str = "device"
+    hints: CheckHints = CheckHints()
     #: what the device delivers, for health lines ("no packets from /dev/ttyACM0 for 1.2 s")
     noun: ClassVar[str] = "samples"
     #: what the error window counts ("3 stream errors in the last 2 s")

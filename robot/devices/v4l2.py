@@ -43,7 +43,7 @@ from urllib.parse import urlsplit
 import cv2
 import numpy as np
 
-from robot.devices.base import Frame
+from robot.devices.base import CheckHints, Frame
 from robot.devices.runtime import DeviceRuntime
 
 if TYPE_CHECKING:
@@ -98,6 +98,7 @@ class V4l2Camera(DeviceRuntime[_Source]):
 
     name = "camera"
     noun = "frames"
+    hints = CheckHints("is the camera plugged in?", "video")
     error_noun = "bad frames"
     rate_unit = "fps"
     open_errors = (CameraOpenError, cv2.error)  # OpenCV asserts on some broken devices

@@ -20,7 +20,7 @@ import numpy as np
 import serial
 
 from robot.config import EncodersConfig
-from robot.devices.base import EncoderBatch
+from robot.devices.base import CheckHints, EncoderBatch
 from robot.devices.encoder_board.clocksync import ClockSync, Unwrapper
 from robot.devices.encoder_board.protocol import (
     MSG_HELLO,
@@ -46,6 +46,11 @@ class EncoderBoard(SerialDevice):
     name = "encoders"
     channels = ENCODER_CHANNELS
     noun = "packets"
+    hints = CheckHints(
+        "is the encoder board plugged in?",
+        "dialout",
+        "flash firmware/encoder_board/main.py (docs/hardware.md)",
+    )
     error_noun = "bad or lost packets"
     stat_keys = (
         "garbage_bytes",

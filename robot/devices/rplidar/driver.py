@@ -41,7 +41,7 @@ import numpy as np
 import serial
 
 from robot.config import LidarConfig
-from robot.devices.base import Health, Scan
+from robot.devices.base import CheckHints, Health, Scan
 from robot.devices.rplidar.protocol import (
     ANGLE_FULL_Q6,
     ANS_DEVHEALTH,
@@ -161,6 +161,7 @@ class Rplidar(SerialDevice):
 
     name = "lidar"
     noun = "revolution"
+    hints = CheckHints("is the RPLIDAR's USB adapter plugged in?", "dialout")
     error_noun = "stream errors"
     rate_unit = "rev/s"
     min_rate_fraction = 0.75
