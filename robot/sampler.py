@@ -178,11 +178,6 @@ class Sampler:
             raw_imu = RawImu(t_ns=pack_i8(it), gyro=pack_f4(iv[:, :3]), accel=pack_f4(iv[:, 3:]))
         scans = [s for s in self._scans if s.t_end_ns <= t]
         self._scans = [s for s in self._scans if s.t_end_ns > t]
-        extras = {}
-        for kind, stream in self._extra.items():
-            xt, xv = stream.take_until(t)
-            fields = list(self.extras[kind].fields)
-            extras[kind] = DeviceSamples(fields=fields, t_ns=pack_i8(xt), values=pack_f8(xv))
         camera = None
         if frame is not None:
             camera = CameraFrame(
@@ -207,5 +202,14 @@ class Sampler:
             lidar=scans,
             drive=self._drive_state(),
             health={d.name: str(d.health()) for d in self.devices},
-            extras=extras,
+            extras=self._take_extras(t),
         )
+
+    def _take_extras(self, t_ns: int) -> dict[str, DeviceSamples]:
+        """The extra kinds' raw samples captured at or before t_ns, not yet in a record."""
+        out = {}
+        for kind, stream in self._extra.items():
+            xt, xv = stream.take_until(t_ns)
+            fields = list(self.extras[kind].fields)
+            out[kind] = DeviceSamples(fields=fields, t_ns=pack_i8(xt), values=pack_f8(xv))
+        return out
