@@ -2,8 +2,11 @@
 
 In the spirit of python-can's ``BusABC``: the sampler, the arbiter and the
 daemon talk only to these Protocols; simulated devices (``robot.devices.sim``)
-and real drivers implement them side by side, and only the composition root
-(``robot.rig``) chooses which.
+and real drivers implement them side by side, and only the backend table
+(``robot.devices.backends``, used by ``robot.rig`` and ``robotd check``)
+says which class serves which config. ``Inspectable`` is what ``robotd
+check`` reads of a real device; ``Probe`` is the interface of a kind beyond
+the five.
 
 Every sample carries its capture time on the monotonic clock, in nanoseconds.
 Streams (encoders, IMU, LiDAR) are read by draining: ``read()`` returns what
