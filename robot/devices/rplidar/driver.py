@@ -252,6 +252,9 @@ class Rplidar(SerialDevice):
         with self._lock:
             if self._fault:
                 return Health("lost", self._fault)
+            if self._last_rx_ns is None:  # say which step it is at (the staleness rule would not)
+                what = "scan starting" if not self._scanning else "motor spinning up?"
+                return Health("lost", f"no revolution from {self.port} yet ({what})")
         return None
 
     def problems(self, now_ns: int) -> list[str]:
