@@ -15,6 +15,7 @@ import numpy as np
 import pytest
 
 from robot.cli import main as robotd_main
+from robot.config import config_from_dict, config_to_dict, load_config
 from robot.devices import backends
 from robot.devices.backends import BuildContext
 from robot.devices.base import SampleBatch
@@ -163,6 +164,16 @@ def test_a_bad_section_for_a_new_kind_is_one_line_and_exit_2(
     assert robotd_main(["check", "--config", str(cfg), "--seconds", "0.1"]) == 2
     err = capsys.readouterr().err.strip()
     assert message in err and str(cfg) in err and len(err.splitlines()) == 1, err
+
+
+def test_a_new_kind_round_trips_through_the_config_dict(
+    tmp_path: Path, thermometer: tuple[int, list[float]]
+) -> None:
+    """What a session's manifest keeps of the config loads back the same."""
+    cfg = load_config(config(tmp_path, '[devices.thermo]\nbackend = "udp"\nport = 9\n'))
+    thermo = cfg.devices.extra["thermo"]
+    assert isinstance(thermo, UdpThermometer.Config) and thermo.port == 9
+    assert config_from_dict(config_to_dict(cfg)) == cfg
 
 
 def test_a_new_kind_is_in_every_record(
