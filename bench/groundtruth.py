@@ -17,7 +17,12 @@ measured, against the true pose, by:
 Throughput: frames per second of the per-frame stage (JPEG decode included) on
 1 and 2 processes, beside the paper's method on the same frames.
 
-    python bench/groundtruth.py [--cameras 10] [--frames 200] [--seed 11]
+The sigma factors of station/groundtruth/track.py (XY_MAP, XY_PARALLAX, TH_PX)
+are fitted on one seed's cameras and reported on another's (held out):
+
+    python bench/groundtruth.py --seed 7 --dump seed7.npz   # the cameras to fit on
+    python bench/groundtruth.py --fit-sigma seed7.npz        # prints the factors
+    python bench/groundtruth.py [--cameras 10] [--frames 200] [--seed 11]  # held out
 """
 
 from __future__ import annotations
@@ -55,7 +60,13 @@ from station.groundtruth.pipeline import (  # noqa: E402
     track_segments,
 )
 from station.groundtruth.sources import ImageFolderFrames  # noqa: E402
-from station.groundtruth.track import Track  # noqa: E402
+from station.groundtruth.track import (  # noqa: E402
+    FIT_SEED,
+    TH_PX,
+    XY_MAP,
+    XY_PARALLAX,
+    Track,
+)
 
 F = np.ndarray
 
@@ -88,6 +99,54 @@ def _ours(
     cal = calibrate(observe_floor(frames, survey), survey, intr, np.stack(robot))  # type: ignore[arg-type]
     tr = track_segments(src.times_ns, dets, [Segment(0, n, cal)], survey, Options())  # type: ignore[arg-type]
     return tr, cal
+
+
+def _components(tr: Track, cal: object, survey: object, poses: F) -> dict[str, F]:
+    """Per frame, the true errors and the parts sigma_xy and sigma_theta are made of."""
+    h = survey.robot_marker.height  # type: ignore[attr-defined]
+    m = cal.mapping  # type: ignore[attr-defined]
+    r = np.hypot(tr.x - m.camera_xy[0], tr.y - m.camera_xy[1])
+    pixel_m = (m.camera_height - h) / float(cal.intrinsics.K[0, 0])  # type: ignore[attr-defined]
+    n = len(tr.x)
+    return {
+        "d": np.hypot(tr.x - poses[:, 0], tr.y - poses[:, 1]),
+        "h": np.abs(np.remainder(tr.theta - poses[:, 2] + math.pi, 2 * math.pi) - math.pi),
+        "detected": np.array([s == "detected" for s in tr.status]),
+        "map": np.full(n, cal.cv.rmse),  # type: ignore[attr-defined]
+        "parallax": cal.camera_fit.parallax_sigma(r, h),  # type: ignore[attr-defined]
+        "theta": np.full(n, pixel_m / (survey.robot_marker.size / math.sqrt(2))),  # type: ignore[attr-defined]
+    }
+
+
+def _coverage(c: dict[str, F], xy_map: float, xy_par: float, th_px: float) -> tuple[float, float]:
+    ok = c["detected"]
+    sxy = np.hypot(xy_map * c["map"], xy_par * c["parallax"])[ok]
+    return (
+        float(np.mean(c["d"][ok] <= 2 * sxy)),
+        float(np.mean(c["h"][ok] <= 2 * th_px * c["theta"][ok])),
+    )
+
+
+def fit_sigma(dump: Path, console: Console) -> None:
+    """The sigma factors that bring every mode's 2-sigma share nearest 95 % on these cameras."""
+    z = np.load(dump)
+    modes = sorted({k.split("_")[0] for k in z.files})
+    comps = {m: {k.split("_", 1)[1]: z[k] for k in z.files if k.startswith(m + "_")} for m in modes}
+    best = (math.inf, 0.0, 0.0)
+    for a in np.arange(0.05, 2.0, 0.025):
+        for b in np.arange(0.1, 3.0, 0.05):
+            worst = max(abs(_coverage(c, a, b, 1.0)[0] - 0.95) for c in comps.values())
+            best = min(best, (worst, float(a), float(b)))
+    ths = np.arange(0.01, 0.2, 0.0025)
+    th = min(
+        ths,
+        key=lambda t: max(abs(_coverage(c, 1.0, 1.0, float(t))[1] - 0.95) for c in comps.values()),
+    )
+    console.print(f"fitted on {dump} (seed {int(z['seed_seed'][0])}):")
+    console.print(f"XY_MAP = {best[1]:.3f}\nXY_PARALLAX = {best[2]:.2f}\nTH_PX = {th:.4f}")
+    for m, c in comps.items():
+        xy, t = _coverage(c, best[1], best[2], float(th))
+        console.print(f"  {m}: 2σ xy {xy:.1%}, 2σ θ {t:.1%} on the cameras fitted on")
 
 
 def _oracle(scene: Scene, dets: list[Detection], poses: F) -> dict:
@@ -132,7 +191,7 @@ def _tp_init(folder: str, survey: object, stride: int) -> None:
 def _tp_work(a: int, b: int, decode_only: bool) -> int:
     src: ImageFolderFrames = _tp["src"]  # type: ignore[assignment]
     det: FrameDetector = _tp["det"]  # type: ignore[assignment]
-    det.tracker.last = None
+    det.tracker.last = det.tracker.prev = None
     for i in range(a, b):
         g = src.gray(i)
         if not decode_only:
@@ -165,8 +224,14 @@ def main() -> None:
     ap.add_argument("--frames", type=int, default=200, help="per camera, at 10 Hz")
     ap.add_argument("--seed", type=int, default=11)
     ap.add_argument("--charuco", type=int, default=15, help="ChArUco images per camera")
+    ap.add_argument("--dump", type=Path, help="save per-frame errors and sigma parts (.npz)")
+    ap.add_argument("--fit-sigma", type=Path, help="fit the sigma factors on a --dump file")
     args = ap.parse_args()
     console = Console(width=170)
+    if args.fit_sigma:
+        fit_sigma(args.fit_sigma, console)
+        return
+    parts: dict[str, list[dict[str, F]]] = {m: [] for m in ("a", "b", "c")}
     work = Path(tempfile.mkdtemp(prefix="bench-gt-"))
     rng = np.random.default_rng(args.seed)
     modes = ("a", "b", "c", "paper", "oracle")
@@ -204,12 +269,18 @@ def main() -> None:
             e["H_sig"] = fit.height_sigma * 1e3
             e["possible"] = cal.possible_error_m * 1e3  # type: ignore[attr-defined]
             results[mode].append(e)
+            parts[mode].append(_components(tr, cal, survey, poses))
         results["oracle"].append(_oracle(scene, dets, poses))
         e, f = _paper(src, scene, poses, 4)
         results["paper"].append(e)
         fps.setdefault("paper's method, 1 process", f)
         cams.append(row)
 
+    if args.dump:
+        flat = {
+            f"{m}_{k}": np.concatenate([c[k] for c in cs]) for m, cs in parts.items() for k in cs[0]
+        }
+        np.savez(args.dump, seed_seed=np.array([args.seed]), **flat)
     t = Table(title="per camera (position mm, heading deg; sigma coverage = share within 2 sigma)")
     for col in (
         "cam",
@@ -298,6 +369,15 @@ def main() -> None:
     s.add_row("goal (b), (c) worst", "<= 2", "<= 5", "<= 0.3", ">= 99 %", "90..99 %", "90..99 %")
     s.add_row("goal (a)", "<= 1", "", "", "", "90..99 %", "90..99 %")
     console.print(s)
+    console.print(
+        f"sigma factors (station/groundtruth/track.py: XY_MAP {XY_MAP}, XY_PARALLAX "
+        f"{XY_PARALLAX}, TH_PX {TH_PX}) were fitted on seed {FIT_SEED}'s cameras: "
+        + (
+            f"these (seed {args.seed}) are held out"
+            if args.seed != FIT_SEED
+            else "THIS IS THAT SEED, so the 2σ shares above are not held out"
+        )
+    )
     t2 = Table(title="throughput on 1080p JPEG frames (decode included)")
     t2.add_column("method")
     t2.add_column("frames/s", justify="right")

@@ -245,6 +245,43 @@ def detect_board(
     return obj, pts, n, ""
 
 
+def _high_error(per_view: F64) -> npt.NDArray[np.bool_]:
+    errors = np.asarray(per_view, dtype=np.float64).ravel()
+    out: npt.NDArray[np.bool_] = errors > max(0.5, 3 * float(np.median(errors)))
+    return out
+
+
+def _solve(objs: list[Any], pts: list[Any], size: tuple[int, int], flags: int) -> tuple[Any, ...]:
+    """(rms, K, dist, std, per-view rms) of OpenCV's calibration, out of a false minimum.
+
+    Started from no distortion, OpenCV's solver can settle in a false minimum
+    when a board sits at the edge of a strongly distorted image (found on a
+    simulated k1 = -0.25 lens: a view at 1.9 px, the principal point 105 px
+    off, while each of that view's corners is within 0.1 px of the true lens).
+    So views far above the others' error are left out once, and the solver
+    restarted on every view from that result; the better of the two is kept.
+    """
+    calibrate_ext: Any = cv2.calibrateCameraExtended  # the stubs do not allow None guesses
+    rms, K, dist, _, _, std, _, per_view = calibrate_ext(objs, pts, size, None, None, flags=flags)
+    high = _high_error(per_view)
+    if high.any() and (~high).sum() >= MIN_IMAGES:
+        keep = [i for i in range(len(objs)) if not high[i]]
+        guess = calibrate_ext(
+            [objs[i] for i in keep], [pts[i] for i in keep], size, None, None, flags=flags
+        )
+        again = calibrate_ext(
+            objs,
+            pts,
+            size,
+            guess[1].copy(),
+            guess[2].copy(),
+            flags=flags | cv2.CALIB_USE_INTRINSIC_GUESS,
+        )
+        if again[0] < rms:
+            rms, K, dist, _, _, std, _, per_view = again
+    return rms, K, dist, std, per_view
+
+
 def calibrate(
     paths: Sequence[Path],
     spec: BoardSpec = DEFAULT_BOARD,
@@ -308,10 +345,7 @@ def calibrate(
 
     flags = cv2.CALIB_FIX_K3 * (not k3) + cv2.CALIB_ZERO_TANGENT_DIST * (not tangential)
     names = ["fix_k3"] * (not k3) + ["zero_tangent_dist"] * (not tangential)
-    calibrate_ext: Any = cv2.calibrateCameraExtended  # the stubs do not allow None guesses
-    rms, K, dist, _, _, std_in, _, per_view = calibrate_ext(
-        objs, pts, size, None, None, flags=int(flags)
-    )
+    rms, K, dist, std_in, per_view = _solve(objs, pts, size, int(flags))
     K = np.asarray(K, dtype=np.float64)
     dist = np.asarray(dist, dtype=np.float64).ravel()[:5]
     sd = np.asarray(std_in, dtype=np.float64).ravel()
@@ -325,9 +359,9 @@ def calibrate(
     for i, e in zip(used_idx, errors, strict=True):
         results[i].rms_px = float(e)
     median = float(np.median(errors))
-    for i in used_idx:
+    for i, high in zip(used_idx, _high_error(errors), strict=True):
         err = results[i].rms_px or 0.0
-        if err > max(0.5, 3 * median):
+        if high:
             results[i].note = (results[i].note + "; " if results[i].note else "") + "high error"
             warnings.append(
                 f"{results[i].file}: reprojection error {err:.2f} px ({median:.2f} px median): "
@@ -376,6 +410,20 @@ class CameraIntrinsics:
     dist: F64  # OpenCV order: k1, k2, p1, p2[, k3, ...]
     width: int
     height: int
+    #: the calibration's own one-sigma errors (fx, cx, k1, ...), empty when the file has none
+    std: dict[str, float] = field(default_factory=dict)
+
+
+def _std(src: str, data: dict[str, Any]) -> dict[str, float]:
+    raw = data.get("std", {})
+    if not isinstance(raw, dict):
+        raise CameraFileError(f"{src}: std: expected an object of one-sigma errors, got {raw!r}")
+    out = {}
+    for k, v in raw.items():
+        if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v) or v < 0:
+            raise CameraFileError(f"{src}: std.{k}: expected a number >= 0, got {v!r}")
+        out[str(k)] = float(v)
+    return out
 
 
 def _matrix(src: str, data: dict[str, Any], key: str, shape: tuple[int, ...] | None) -> F64:
@@ -426,4 +474,4 @@ def load_camera(path: Path) -> CameraIntrinsics:
             f"{src}: dist: expected 4, 5, 8, 12 or 14 coefficients (OpenCV order), "
             f"got {data['dist']!r}"
         )
-    return CameraIntrinsics(K=K, dist=dist, width=dims[0], height=dims[1])
+    return CameraIntrinsics(K=K, dist=dist, width=dims[0], height=dims[1], std=_std(src, data))

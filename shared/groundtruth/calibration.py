@@ -8,11 +8,12 @@ marker the robot hides in some frames is seen in the others.
 from __future__ import annotations
 
 from collections.abc import Iterable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 import numpy.typing as npt
 
+from shared.groundtruth.camera_check import CameraCheck, check_camera
 from shared.groundtruth.camera_fit import CameraFit, fit_camera
 from shared.groundtruth.detect import detect_markers, make_detector
 from shared.groundtruth.mapping import (
@@ -72,6 +73,9 @@ class Calibration:
     camera_fit: CameraFit
     #: 2 sigma of the robot's height correction at the farthest floor marker from the nadir, m
     possible_error_m: float
+    #: a camera file checked against the arena (None: no file given)
+    camera_check: CameraCheck | None = None
+    warnings: list[str] = field(default_factory=list)
 
     @property
     def used(self) -> list[int]:
@@ -115,19 +119,44 @@ def calibrate(
     ids = sorted(used)
     img = np.concatenate([used[i][0] for i in ids])
     obj = np.concatenate([np.c_[used[i][1], np.full(4, heights[i])] for i in ids])
+    robot = np.zeros((0, 4, 2)) if robot_px is None else robot_px
     fit = fit_camera(
         obj,
         img,
-        np.zeros((0, 4, 2)) if robot_px is None else robot_px,
+        robot,
         survey,
         intr,
         fixed=intrinsics is not None,
         use_markers_at_height=bool(raised),
     )
-    if intrinsics is None:
+    check = None
+    warnings = []
+    if intrinsics is not None:
+        # the file against what the arena says of the same camera
+        free = fit_camera(obj, img, robot, survey, intr, fixed=False, use_markers_at_height=False)
+        check = check_camera(intrinsics, fit, free, survey.robot_marker.size)
+        if not check.agrees:
+            fit = fit_camera(
+                obj,
+                img,
+                robot,
+                survey,
+                intr,
+                fixed=False,
+                use_markers_at_height=bool(raised),
+                prior=check.prior(),
+            )
+            src = f"{intrinsics.source}, refitted to the arena"
+            fit = replace(fit, mode=src, intrinsics=replace(fit.intrinsics, source=src))
+            warnings.append(
+                f"camera file {check.describe(intrinsics.source)}; refitted with the file as a "
+                f"prior (its errors x{check.inflate:.1f}): recalibrate (`station "
+                "calibrate-camera`) or check that the file is this camera's, at this zoom"
+            )
+    if intrinsics is None or (check is not None and not check.agrees):
         intr = fit.intrinsics
         cv = cross_validate({i: g for i, g in groups.items() if i not in flagged}, intr)
     mapping = fit_mapping(groups, sorted(cv.held_out), intr, cv.smoothing)
     reach = float(np.max(np.linalg.norm(mapping.model_points - mapping.camera_xy, axis=1)))
     worst = 2.0 * float(fit.parallax_sigma(np.array([reach]), survey.robot_marker.height)[0])
-    return Calibration(mapping, cv, intr, flagged, unseen, obs, fit, worst)
+    return Calibration(mapping, cv, intr, flagged, unseen, obs, fit, worst, check, warnings)

@@ -68,6 +68,9 @@ class CameraFit:
     mode: str  # which information pinned the camera
     robot_frames: int
     rms_px: dict[str, float]  # per residual group
+    #: (f, cx, cy, k1, k2, p1, p2) as fitted and their covariance (zeros when kept fixed)
+    intrinsics_x: F64
+    intrinsics_cov: F64
 
     def parallax_sigma(self, distance_from_nadir: F64, marker_height: float) -> F64:
         """One sigma of the height correction's error at these distances from the nadir, m.
@@ -79,6 +82,12 @@ class CameraFit:
         r = np.asarray(distance_from_nadir, dtype=np.float64)
         out: F64 = np.hypot(r * h * self.height_sigma / H**2, self.center_xy_sigma * h / H)
         return out
+
+
+def intrinsics_vector(K: F64, dist: F64) -> F64:
+    """(f, cx, cy, k1, k2, p1, p2): the intrinsics the fit estimates (fx taken for f)."""
+    d = np.r_[np.ravel(dist), np.zeros(4)]
+    return np.array([K[0, 0], K[0, 2], K[1, 2], d[0], d[1], d[2], d[3]], dtype=np.float64)
 
 
 def _rigid_fit_batch(local: F64, world: F64) -> tuple[F64, F64]:
@@ -124,7 +133,9 @@ class _Problem:
         self.fixed = fixed
         self.measured_height = measured_height
         self.sigma = {"floor": 0.3, "robot": 0.3}  # px, refined from the residuals
-        self.f0 = 0.0  # the focal length's prior centre, set by fit_camera
+        # the intrinsics' prior (f, cx, cy, k1, k2, p1, p2): centre and sigma, set by fit_camera
+        self.prior_x = np.zeros(7)
+        self.prior_sigma = np.ones(7)
 
     def unpack(self, x: F64) -> tuple[F64, F64, F64, F64, float]:
         if self.fixed is not None:
@@ -150,13 +161,13 @@ class _Problem:
             out["height"] = np.array([(c[2] - self.measured_height[0]) / self.measured_height[1]])
         out["size"] = np.array([(size - self.size0) / self.size_sigma])
         if self.fixed is None:
-            vals = dict(zip(_INTR, x[:7], strict=True))
-            ref = {"cx": self.center0[0], "cy": self.center0[1]}
-            out["prior"] = np.array(
-                [(vals[k] - ref.get(k, 0.0)) / s for k, s in PRIOR_SIGMA.items()]
-                + [(vals["f"] - self.f0) / (FOCAL_PRIOR * self.f0)]
-            )
+            out["prior"] = (x[:7] - self.prior_x) / self.prior_sigma
         return out
+
+    def weak_prior(self, f0: float) -> None:
+        """The default prior: sane lens terms, the focal length within half of ``f0``."""
+        self.prior_x = np.array([f0, *self.center0, 0.0, 0.0, 0.0, 0.0])
+        self.prior_sigma = np.array([FOCAL_PRIOR * f0, *(PRIOR_SIGMA[k] for k in _INTR[1:])])
 
     def _robot(self, K: F64, dist: F64, rvec: F64, tvec: F64, size: float) -> F64:
         n = len(self.robot_px)
@@ -201,12 +212,15 @@ def fit_camera(
     *,
     fixed: bool,
     use_markers_at_height: bool,
+    prior: tuple[F64, F64] | None = None,
 ) -> CameraFit:
     """The camera from floor (and raised) marker corners and the robot marker's corners.
 
     ``floor_obj`` (m, 3-D) and ``floor_img`` (px) are the markers' corners;
     ``robot_px`` (n, 4, 2) the robot marker's corners in n frames; ``start`` the
     intrinsics to start from (kept fixed when ``fixed``: a calibrated camera).
+    ``prior``: centre and sigma of (f, cx, cy, k1, k2, p1, p2) (default: weak,
+    around ``start``'s focal length and the image centre).
     """
     size = (start.width, start.height)
     robot_px = np.asarray(robot_px, dtype=np.float64).reshape(-1, 4, 2)
@@ -230,9 +244,10 @@ def fit_camera(
     if fixed:
         x0 = pose
     else:
-        k, d = start.K, np.r_[start.dist, np.zeros(5)]
-        prob.f0 = float(k[0, 0])
-        x0 = np.r_[k[0, 0], k[0, 2], k[1, 2], d[0], d[1], d[2], d[3], pose]
+        prob.weak_prior(float(start.K[0, 0]))
+        if prior is not None:
+            prob.prior_x, prob.prior_sigma = (np.asarray(a, np.float64) for a in prior)
+        x0 = np.r_[intrinsics_vector(start.K, start.dist), pose]
         lo = np.r_[FOCAL_BOUNDS[0] * size[0], np.full(6, -np.inf), lo]
         hi = np.r_[FOCAL_BOUNDS[1] * size[0], np.full(6, np.inf), hi]
         x0[0] = np.clip(x0[0], lo[0] * 1.01, hi[0] * 0.99)
@@ -293,4 +308,6 @@ def fit_camera(
         mode=mode,
         robot_frames=len(robot_px),
         rms_px=rms,
+        intrinsics_x=intrinsics_vector(K, dist) if fixed else sol.x[:7].copy(),
+        intrinsics_cov=np.zeros((7, 7)) if fixed else cov[:7, :7],
     )

@@ -4,10 +4,13 @@ Detection runs on the raw (distorted) frame, never on a warped one: corners are
 mapped to the floor afterwards (``mapping``), which is far cheaper than warping
 every image and keeps the corners sharp.
 
-The robot's marker is searched first in a window around where it was in the
-previous frame (a few milliseconds), and only when it is not there in the
-whole frame at half resolution, then refined at full resolution (or, failing
-that, in the whole frame at full resolution).
+The robot's marker is searched first in a window around where it should be
+(where it was, moved as much as in the frame before), thresholded at one scale
+sized to the marker's modules (a millisecond; measured on 1080p simulated
+frames: 4x faster than OpenCV's four scales, corners as close to the true
+ones), and only when it is not there in the whole frame at half resolution,
+then refined at full resolution (or, failing that, in the whole frame at full
+resolution).
 """
 
 from __future__ import annotations
@@ -68,14 +71,40 @@ class RobotMarkerTracker:
 
     detector: cv2.aruco.ArucoDetector
     marker_id: int
-    #: extra search margin around the last position, as a multiple of the marker's size
+    #: extra search margin around the predicted position, as a multiple of the marker's size
     margin: float = 1.2
     last: F64 | None = field(default=None, repr=False)
+    prev: F64 | None = field(default=None, repr=False)  # the frame before ``last``
     roi_hits: int = 0
     full_searches: int = 0
+    _by_window: dict[int, cv2.aruco.ArucoDetector] = field(default_factory=dict, repr=False)
 
-    def _detect_in(self, gray: U8, x0: int, y0: int, x1: int, y1: int) -> F64 | None:
-        found = detect_markers(np.ascontiguousarray(gray[y0:y1, x0:x1]), self.detector)
+    def _window_detector(self, corners: F64) -> cv2.aruco.ArucoDetector:
+        """One threshold scale, about 1.3 of the marker's modules (border included)."""
+        side = float(np.mean(np.linalg.norm(corners - np.roll(corners, 1, axis=0), axis=1)))
+        bits = int(self.detector.getDictionary().markerSize) + 2
+        win = int(np.clip(2 * round(0.65 * side / bits) + 1, 5, 35))
+        if win not in self._by_window:
+            p = self.detector.getDetectorParameters()
+            p.adaptiveThreshWinSizeMin = p.adaptiveThreshWinSizeMax = win
+            self._by_window[win] = cv2.aruco.ArucoDetector(self.detector.getDictionary(), p)
+        return self._by_window[win]
+
+    def _found(self, c: F64 | None, prev: F64 | None) -> F64 | None:
+        self.prev, self.last = (prev if c is not None else None), c
+        return c
+
+    def _detect_in(
+        self,
+        gray: U8,
+        x0: int,
+        y0: int,
+        x1: int,
+        y1: int,
+        detector: cv2.aruco.ArucoDetector | None = None,
+    ) -> F64 | None:
+        roi = np.ascontiguousarray(gray[y0:y1, x0:x1])
+        found = detect_markers(roi, detector or self.detector)
         c = found.get(self.marker_id)
         return None if c is None else c + np.array([x0, y0], dtype=np.float64)
 
@@ -90,11 +119,15 @@ class RobotMarkerTracker:
 
     def find(self, gray: U8) -> F64 | None:
         if self.last is not None:
-            c = self._detect_in(gray, *self._window(gray, self.last, self.margin))
+            guess = self.last if self.prev is None else 2 * self.last - self.prev
+            c = self._detect_in(
+                gray,
+                *self._window(gray, guess, self.margin),
+                self._window_detector(self.last),
+            )
             if c is not None:
                 self.roi_hits += 1
-                self.last = c
-                return c
+                return self._found(c, self.last)
         self.full_searches += 1
         half = (gray.shape[1] // 2, gray.shape[0] // 2)
         small = np.asarray(cv2.resize(gray, half, interpolation=cv2.INTER_AREA), dtype=np.uint8)
@@ -108,5 +141,4 @@ class RobotMarkerTracker:
             # half resolution, or a tight window, can miss a marker the whole frame shows
             # (seen on random cameras in 1-2 % of frames); paid only while it is lost
             c = detect_markers(gray, self.detector).get(self.marker_id)
-        self.last = c
-        return c
+        return self._found(c, None)  # found afresh: no motion to predict from yet

@@ -50,6 +50,8 @@ class Intrinsics:
     width: int
     height: int
     source: str  # "calibrated: <file>" or "estimated from the floor markers"
+    #: a calibration's own one-sigma errors (fx, cx, cy, k1, k2, p1, p2), when it states them
+    std: dict[str, float] = field(default_factory=dict)
 
 
 @dataclass(frozen=True)

@@ -25,7 +25,7 @@ def load_intrinsics(path: Path | None) -> Intrinsics | None:
     from station.camera_calibration import load_camera
 
     cam = load_camera(path)
-    return Intrinsics(cam.K, cam.dist, cam.width, cam.height, f"calibrated: {path}")
+    return Intrinsics(cam.K, cam.dist, cam.width, cam.height, f"calibrated: {path}", cam.std)
 
 
 def _check_survey(survey: Survey, force: bool) -> list[str]:

@@ -56,10 +56,10 @@ class FrameDetector:
 
     def detect(self, i: int, gray: U8 | None) -> Detection:
         if gray is None:
-            self.tracker.last = None
+            self.tracker.last = self.tracker.prev = None
             return Detection("undecodable", None, None)
         if int(gray.max()) - int(gray.min()) < BLANK_SPAN:
-            self.tracker.last = None
+            self.tracker.last = self.tracker.prev = None
             return Detection("blank", None, None)
         c = self.tracker.find(gray)
         cal = self._unbiased(gray, c) if c is not None and i % self.stride == 0 else None

@@ -13,6 +13,7 @@ import numpy as np
 
 from shared.atomic import write_atomic
 from shared.groundtruth.calibration import Calibration
+from shared.groundtruth.camera_check import LIMIT_D2
 from shared.survey import Survey
 from station.groundtruth.pipeline import GroundTruth
 
@@ -78,6 +79,15 @@ def camera_fit_report(cal: Calibration) -> dict[str, Any]:
         "residual_rms_px": {k: round(v, 3) for k, v in fit.rms_px.items()},
         # 2 sigma of the height correction at the farthest floor marker from the nadir
         "possible_error_mm": round(cal.possible_error_m * 1e3, 2),
+        "camera_file_check": None
+        if (ck := cal.camera_check) is None
+        else {
+            "d2": round(ck.d2, 1),
+            "limit": LIMIT_D2,
+            "agrees": ck.agrees,
+            "floor_rms_px_file_refitted": [round(v, 3) for v in ck.floor_rms_px],
+            "robot_marker_size_ratio": round(ck.robot_size_ratio, 5),
+        },
     }
 
 

@@ -102,7 +102,7 @@ def _init_worker(spec: SourceSpec, survey: Survey, stride: int) -> None:
 def _measure_block(start: int, stop: int) -> list[Detection]:
     assert _worker is not None
     source, det = _worker
-    det.tracker.last = None
+    det.tracker.last = det.tracker.prev = None
     return [det.detect(i, source.gray(i)) for i in range(start, stop)]
 
 
@@ -372,7 +372,7 @@ def _frame_warnings(
 
 
 def view_warnings(cal: Calibration) -> list[str]:
-    out = []
+    out = list(cal.warnings)
     if cal.flagged:
         out.append(
             f"floor markers {cal.flagged} left out: their held-out residual says the "

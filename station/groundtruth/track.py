@@ -33,6 +33,9 @@ RESEED_AFTER = 3
 XY_MAP = 0.4
 XY_PARALLAX = 0.9
 TH_PX = 0.055
+#: The bench seed the factors were fitted on (``bench/groundtruth.py --fit-sigma``); the
+#: bench reports coverage on another seed's cameras, held out.
+FIT_SEED = 7
 
 
 @dataclass(frozen=True)
