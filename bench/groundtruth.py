@@ -23,6 +23,7 @@ are fitted on one seed's cameras and reported on another's (held out):
     python bench/groundtruth.py --seed 7 --dump seed7.npz   # the cameras to fit on
     python bench/groundtruth.py --fit-sigma seed7.npz        # prints the factors
     python bench/groundtruth.py [--cameras 10] [--frames 200] [--seed 11]  # held out
+    python bench/groundtruth.py --coverage seed11.npz  # its 2σ shares, factors as now
 """
 
 from __future__ import annotations
@@ -127,11 +128,26 @@ def _coverage(c: dict[str, F], xy_map: float, xy_par: float, th_px: float) -> tu
     )
 
 
+def _load(dump: Path) -> tuple[int, dict[str, dict[str, F]]]:
+    z = np.load(dump)
+    modes = sorted({k.split("_")[0] for k in z.files} - {"seed"})
+    comps = {m: {k.split("_", 1)[1]: z[k] for k in z.files if k.startswith(m + "_")} for m in modes}
+    return int(z["seed_seed"][0]), comps
+
+
+def coverage_of(dump: Path, console: Console) -> None:
+    """The 2-sigma shares on a --dump file with the factors now in track.py."""
+    seed, comps = _load(dump)
+    held = "held out" if seed != FIT_SEED else "NOT held out: the seed fitted on"
+    console.print(f"{dump} (seed {seed}, {held}; factors fitted on seed {FIT_SEED}):")
+    for m, c in comps.items():
+        xy, t = _coverage(c, XY_MAP, XY_PARALLAX, TH_PX)
+        console.print(f"  ({m}): 2σ xy {xy:.1%}, 2σ θ {t:.1%} of {int(c['detected'].sum())} frames")
+
+
 def fit_sigma(dump: Path, console: Console) -> None:
     """The sigma factors that bring every mode's 2-sigma share nearest 95 % on these cameras."""
-    z = np.load(dump)
-    modes = sorted({k.split("_")[0] for k in z.files})
-    comps = {m: {k.split("_", 1)[1]: z[k] for k in z.files if k.startswith(m + "_")} for m in modes}
+    seed, comps = _load(dump)
     best = (math.inf, 0.0, 0.0)
     for a in np.arange(0.05, 2.0, 0.025):
         for b in np.arange(0.1, 3.0, 0.05):
@@ -142,7 +158,7 @@ def fit_sigma(dump: Path, console: Console) -> None:
         ths,
         key=lambda t: max(abs(_coverage(c, 1.0, 1.0, float(t))[1] - 0.95) for c in comps.values()),
     )
-    console.print(f"fitted on {dump} (seed {int(z['seed_seed'][0])}):")
+    console.print(f"fitted on {dump} (seed {seed}):")
     console.print(f"XY_MAP = {best[1]:.3f}\nXY_PARALLAX = {best[2]:.2f}\nTH_PX = {th:.4f}")
     for m, c in comps.items():
         xy, t = _coverage(c, best[1], best[2], float(th))
@@ -226,10 +242,18 @@ def main() -> None:
     ap.add_argument("--charuco", type=int, default=15, help="ChArUco images per camera")
     ap.add_argument("--dump", type=Path, help="save per-frame errors and sigma parts (.npz)")
     ap.add_argument("--fit-sigma", type=Path, help="fit the sigma factors on a --dump file")
+    ap.add_argument("--coverage", type=Path, help="2-sigma shares on a --dump file, as now")
+    ap.add_argument(
+        "--ours-only",
+        action="store_true",
+        help="skip the throughput, the paper's method and the oracle (a run to fit on)",
+    )
     args = ap.parse_args()
     console = Console(width=170)
-    if args.fit_sigma:
-        fit_sigma(args.fit_sigma, console)
+    if args.fit_sigma or args.coverage:
+        fit_sigma(args.fit_sigma, console) if args.fit_sigma else coverage_of(
+            args.coverage, console
+        )
         return
     parts: dict[str, list[dict[str, F]]] = {m: [] for m in ("a", "b", "c")}
     work = Path(tempfile.mkdtemp(prefix="bench-gt-"))
@@ -245,7 +269,7 @@ def main() -> None:
         render_folder(scene, poses, folder, seed=k)
         src = ImageFolderFrames(folder, None, 10.0)
         dets = detect_all(src, scene.stated, Options(workers=2), None)
-        if k == 0:
+        if k == 0 and not args.ours_only:
             for procs in (1, 2):
                 fps[f"JPEG decode alone (baseline), {procs} process(es)"] = throughput(
                     folder, scene.stated, len(dets), procs, True
@@ -270,10 +294,14 @@ def main() -> None:
             e["possible"] = cal.possible_error_m * 1e3  # type: ignore[attr-defined]
             results[mode].append(e)
             parts[mode].append(_components(tr, cal, survey, poses))
-        results["oracle"].append(_oracle(scene, dets, poses))
-        e, f = _paper(src, scene, poses, 4)
-        results["paper"].append(e)
-        fps.setdefault("paper's method, 1 process", f)
+        if args.ours_only:
+            results["oracle"].append(_errors(*np.full((3, len(poses)), np.nan), poses))
+            results["paper"].append(results["oracle"][-1])
+        else:
+            results["oracle"].append(_oracle(scene, dets, poses))
+            e, f = _paper(src, scene, poses, 4)
+            results["paper"].append(e)
+            fps.setdefault("paper's method, 1 process", f)
         cams.append(row)
 
     if args.dump:

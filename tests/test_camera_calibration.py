@@ -261,6 +261,9 @@ GOOD = {
         ({"width": "1920"}, "width: expected a positive whole number"),
         ({"height": 0}, "height: expected a positive whole number"),
         ({"format": "something-else"}, "format: expected 'odomlab-camera/1'"),
+        ({"std": [1.0, 2.0]}, "std: expected an object of one-sigma errors"),
+        ({"std": {"fx": -1.0}}, "std.fx: expected a number >= 0"),
+        ({"std": {"cx": "small"}}, "std.cx: expected a number >= 0"),
     ],
 )
 def test_malformed_camera_file(tmp_path: Path, change: dict[str, object], expected: str) -> None:
@@ -284,3 +287,34 @@ def test_camera_file_not_json_or_missing(tmp_path: Path) -> None:
     good.write_text(json.dumps(GOOD))
     cam = load_camera(good)
     assert cam.K.shape == (3, 3) and cam.dist.tolist() == GOOD["dist"]
+
+
+def test_a_board_at_the_edge_of_a_strong_lens_does_not_leave_a_false_minimum() -> None:
+    """A random bench camera (k1 = -0.25) whose 15 views put OpenCV's solver, started from
+    no distortion, in a false minimum (0.6 px, the principal point 100 px off); the
+    corners are the board's projected through the true lens with 0.05 px of noise."""
+    from robot.devices.sim.random_scene import draw_scene, path
+    from station.camera_calibration import _solve
+
+    rng = np.random.default_rng(11)
+    for _ in range(9):  # bench/groundtruth.py --seed 11, camera 8
+        scene = draw_scene(rng)
+        path(200, 10.0, rng)
+    cam = scene.camera
+    # only the renderer's pose drawing is needed, not its per-pixel rays (slow to set up)
+    r = object.__new__(CharucoRenderer)
+    r.model, r.spec, r._rng = cam, DEFAULT_BOARD, np.random.default_rng(1)
+    obj = np.asarray(DEFAULT_BOARD.board().getChessboardCorners(), np.float32)
+    noise = np.random.default_rng(0)
+    objs, pts = [], []
+    for rvec, tvec in r.covering_poses(15):
+        uv = r.project_corners(rvec, tvec)
+        inside = (uv[:, 0] > 3) & (uv[:, 0] < 1916) & (uv[:, 1] > 3) & (uv[:, 1] < 1076)
+        objs.append(obj[inside])
+        pts.append((uv[inside] + noise.normal(0, 0.05, uv[inside].shape)).astype(np.float32))
+    flags = cv2.CALIB_FIX_K3
+    plain = cv2.calibrateCameraExtended(objs, pts, (1920, 1080), None, None, flags=flags)  # type: ignore[call-overload]
+    assert plain[0] > 0.3 and abs(plain[1][0, 2] - cam.K[0, 2]) > 30  # the trap is there
+    rms, K, _dist, _std, per_view = _solve(objs, pts, (1920, 1080), flags)
+    assert rms < 0.1 and float(np.max(per_view)) < 0.2
+    assert abs(K[0, 2] - cam.K[0, 2]) < 5 and abs(K[0, 0] / cam.K[0, 0] - 1) < 0.005

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import math
 import os
 from pathlib import Path
@@ -11,6 +12,7 @@ import pytest
 
 from robot.devices.sim.random_scene import Scene, draw_scene, path, render_folder
 from shared.groundtruth.calibration import calibrate, observe_floor
+from station.groundtruth.command import load_intrinsics
 from station.groundtruth.outputs import camera_fit_report
 from station.groundtruth.pipeline import (
     Options,
@@ -120,3 +122,52 @@ def test_markers_at_known_heights_pin_the_camera_height() -> None:
     assert raised.mode == "estimated from the floor markers + markers at known heights"
     assert raised.height_sigma < alone.height_sigma / 3
     assert abs(raised.height - true_h) < max(3 * raised.height_sigma, 0.01)
+
+
+def _camera_file(path: Path, K: np.ndarray, dist: np.ndarray) -> Path:
+    """A camera file as `station calibrate-camera` writes it, with a good calibration's errors."""
+    std = {"fx": 1.2, "fy": 1.2, "cx": 1.3, "cy": 1.2, "k1": 0.004, "k2": 0.004}
+    std |= {"p1": 2e-4, "p2": 2e-4}
+    data = {"format": "odomlab-camera/1", "width": 1920, "height": 1080}
+    path.write_text(json.dumps({**data, "K": K.tolist(), "dist": dist.tolist(), "std": std}))
+    return path
+
+
+def test_a_camera_file_that_disagrees_with_the_arena_is_refitted_with_a_warning(
+    drawn: Drawn, tmp_path: Path
+) -> None:
+    scene, poses, folder, seed = drawn
+    src = ImageFolderFrames(folder, None, 10.0)
+    dets = detect_all(src, scene.stated, Options(workers=1), None)
+    floor = [g for i in range(0, FRAMES, 2) if (g := src.gray(i)) is not None]
+    robot = np.stack([d.calibration_corners for d in dets if d.calibration_corners is not None])
+    obs = observe_floor(floor, scene.stated)
+    cam = scene.camera
+    wrong_k = cam.K.copy()
+    wrong_k[0, 0] *= 1.025
+    wrong_k[1, 1] *= 1.025
+    wrong_k[0, 2] += 80.0  # another camera's file, or a calibration in a false minimum
+    files = {
+        "right": _camera_file(tmp_path / "right.json", cam.K, cam.dist),
+        "wrong": _camera_file(tmp_path / "wrong.json", wrong_k, cam.dist),
+    }
+    for name, f in files.items():
+        intr = load_intrinsics(f)
+        cal = calibrate(obs, scene.stated, intr, robot)
+        tr = track_segments(src.times_ns, dets, [Segment(0, FRAMES, cal)], scene.stated, Options())
+        ok = ~np.isnan(tr.x)
+        err = np.hypot(tr.x - poses[:, 0], tr.y - poses[:, 1])[ok]
+        ck = cal.camera_check
+        assert ck is not None
+        said = [w for w in view_warnings(cal) if "disagrees" in w]
+        desc = (name, seed, ck.d2, np.median(err), scene.description)
+        if name == "right":
+            assert ck.agrees and not said, desc
+            assert np.median(err) <= 0.001, desc
+        else:
+            assert not ck.agrees and ck.floor_rms_px[0] > 2 * ck.floor_rms_px[1], desc
+            (w,) = said
+            assert w.startswith(f"camera file {f} disagrees with the floor and robot markers")
+            assert "principal point -8" in w or "principal point -7" in w, w
+            assert "refitted to the arena" in camera_fit_report(cal)["mode"]
+            assert np.median(err) <= 0.002, desc

@@ -133,7 +133,9 @@ def calibrate(
     warnings = []
     if intrinsics is not None:
         # the file against what the arena says of the same camera
-        free = fit_camera(obj, img, robot, survey, intr, fixed=False, use_markers_at_height=False)
+        free = fit_camera(
+            obj, img, robot, survey, intr, fixed=False, use_markers_at_height=bool(raised)
+        )
         check = check_camera(intrinsics, fit, free, survey.robot_marker.size)
         if not check.agrees:
             fit = fit_camera(
