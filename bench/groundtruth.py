@@ -149,10 +149,18 @@ def fit_sigma(dump: Path, console: Console) -> None:
     """The sigma factors that bring every mode's 2-sigma share nearest 95 % on these cameras."""
     seed, comps = _load(dump)
     best = (math.inf, 0.0, 0.0)
+    as_propagated = (math.inf, 0.0, 1.0)  # the camera fit's covariance taken as it is
     for a in np.arange(0.05, 2.0, 0.025):
         for b in np.arange(0.1, 3.0, 0.05):
             worst = max(abs(_coverage(c, a, b, 1.0)[0] - 0.95) for c in comps.values())
             best = min(best, (worst, float(a), float(b)))
+        worst = max(abs(_coverage(c, a, 1.0, 1.0)[0] - 0.95) for c in comps.values())
+        as_propagated = min(as_propagated, (worst, float(a), 1.0))
+    console.print(
+        f"with XY_PARALLAX = 1 (the fit's covariance as propagated): XY_MAP = "
+        f"{as_propagated[1]:.3f}, worst mode {as_propagated[0]:.1%} from 95 %; both free: "
+        f"{best[0]:.1%}"
+    )
     ths = np.arange(0.01, 0.2, 0.0025)
     th = min(
         ths,
