@@ -388,7 +388,7 @@ def main() -> None:
 
         def cw(key: str, r: list[dict] = r) -> str:
             v = np.array([e[key] for e in r])
-            if np.isnan(v).all():
+            if np.isnan(v).all() or not sum(e["n"] for e in r):
                 return ""
             pooled = float(np.average(v, weights=[e["n"] for e in r]))
             return f"{pooled:.1%} ({v.min():.1%}..{v.max():.1%})"
@@ -421,6 +421,15 @@ def main() -> None:
         t2.add_row(name, f"{v:.0f}")
     t2.add_row("goal", ">= 200 (2 processes)")
     console.print(t2)
+    for procs in (1, 2):
+        ours = fps.get(f"ours (decode + detect), {procs} process(es)")
+        alone = fps.get(f"JPEG decode alone (baseline), {procs} process(es)")
+        if ours and alone:
+            console.print(
+                f"{procs} process(es): ours at {ours / alone:.0%} of decode alone, same run "
+                "(a loaded machine slows both: compare the ratio; 200 fps is 83 % of the 240 "
+                "fps decode this machine does at rest)"
+            )
     console.print(f"(frames left in {work})")
 
 

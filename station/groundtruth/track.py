@@ -23,18 +23,18 @@ F64 = npt.NDArray[np.float64]
 #: How many consecutive detections that agree with each other but not with the
 #: last accepted one make a new start (the last accepted one was the outlier).
 RESEED_AFTER = 3
-#: How the pose's error scale follows from its parts (``track``), set so that the
-#: error stays within 2 sigma in 90-99 % of frames over the random cameras of
-#: bench/groundtruth.py (fitted on --seed 7 and --seed 11, twenty cameras: 95 %
-#: calibrated, 99 % estimated, 93 % with a measured height): the map's share of its
-#: held-out residual (held out, a marker is extrapolated to; the robot is mostly
-#: between markers), the share of the camera fit's height-correction sigma, and the
-#: heading's corner noise in pixels (the map moves all four corners alike).
-XY_MAP = 0.4
-XY_PARALLAX = 0.9
+#: How the pose's error scale follows from its parts (``track``): the map's share of its
+#: held-out residual (held out, a marker is extrapolated to; the robot is mostly between
+#: markers), the share of the camera fit's height-correction sigma (propagated from its
+#: covariance), and the heading's corner noise in pixels (the map moves all four corners
+#: alike). Fitted by ``bench/groundtruth.py --fit-sigma`` on the cameras of --seed 7
+#: (``FIT_SEED``) to bring each mode's share within 2 sigma nearest 95 % there (96.8 %
+#: calibrated, 96.1 % estimated, 93.2 % with a measured height), and reported by the bench
+#: on other seeds' cameras, held out (seed 11: 98.2 %, 98.9 %, 83.5 %: with a measured
+#: height, one camera's error of 1.5 mm is not the height correction's, and no part says so).
+XY_MAP = 0.35
+XY_PARALLAX = 0.80
 TH_PX = 0.055
-#: The bench seed the factors were fitted on (``bench/groundtruth.py --fit-sigma``); the
-#: bench reports coverage on another seed's cameras, held out.
 FIT_SEED = 7
 
 
