@@ -22,6 +22,7 @@ from dataclasses import dataclass
 
 from robot.config import DriveConfig
 from robot.devices.base import Motors
+from shared.errors import UserError
 from shared.records import DriveState
 
 #: The deadman timer fires this much early to absorb the event loop's wake-up
@@ -29,11 +30,11 @@ from shared.records import DriveState
 DEADMAN_SLACK_NS = 5_000_000
 
 
-class EStopped(RuntimeError):
+class EStopped(UserError, RuntimeError):
     pass
 
 
-class DeadmanStopped(RuntimeError):
+class DeadmanStopped(UserError, RuntimeError):
     """A drive command after a deadman stop, before the stop that starts a new sequence."""
 
 

@@ -12,10 +12,8 @@ from typing import Any
 
 from robot.config import Config, ConfigError, load_config
 from robot.drive_source import DRIVE_CHOICES
-from robot.recorder import SessionError
-from shared.drive_patterns import ScriptError
+from shared.errors import exit_code_for
 from shared.keys import KeyFileError
-from shared.survey import SurveyError
 
 DEFAULT_CONFIG = Path("/etc/robotd/robotd.toml")
 
@@ -314,11 +312,10 @@ def main(argv: list[str] | None = None) -> int:
     )
     try:
         return int(args.func(args))
-    except (ConfigError, SurveyError, ScriptError, SessionError, KeyFileError) as e:
-        print(f"robotd: {e}", file=sys.stderr)
-        return 2
     except KeyboardInterrupt:
         return 130
+    except Exception as e:  # a user error is one line and 2; anything else a bug (a traceback)
+        return exit_code_for("robotd", e)
 
 
 if __name__ == "__main__":

@@ -15,6 +15,7 @@ from typing import Annotated, Any, Literal
 
 import msgspec
 
+from shared.errors import UserError
 from shared.textfile import read_user_text
 
 Pos = Annotated[float, msgspec.Meta(gt=0)]
@@ -213,7 +214,7 @@ class Config(_Strict):
         return Path(self.server.authorized_keys_dir or Path(self.state_dir) / "authorized_keys")
 
 
-class ConfigError(ValueError):
+class ConfigError(UserError, ValueError):
     """A config that cannot be used. ``str()`` is the one line to show the user."""
 
 

@@ -8,6 +8,7 @@ from pathlib import Path
 from robot.config import Config
 from robot.rig import Rig
 from shared.drive_patterns import PATTERNS, SegmentPlayer, load_script
+from shared.errors import InputError
 
 #: t_ns -> (linear, angular), or None when a script has ended.
 DriveSource = Callable[[int], tuple[float, float] | None]
@@ -28,7 +29,7 @@ def make_drive_source(
         from robot.devices.sim.operator import RandomWalkOperator
 
         if rig.world is None:
-            raise ValueError("--drive random needs the simulated rig")
+            raise InputError("--drive random needs the simulated rig")
         op = RandomWalkOperator(
             rig.world,
             rig.survey.arena,

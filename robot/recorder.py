@@ -24,6 +24,7 @@ from typing import Any
 
 from shared import __version__, recordlog
 from shared.atomic import write_atomic
+from shared.errors import UserError
 from shared.log_index import Entry, build_index, read_bodies
 from shared.records import ENCODER_CHANNELS, Record, decode_record, encode_record
 from shared.session import (
@@ -49,7 +50,7 @@ RESERVE_BYTES = 256 * 1024
 TruthSource = Callable[[int], tuple[float, float, float, float, float]]
 
 
-class SessionError(RuntimeError):
+class SessionError(UserError, RuntimeError):
     """A session cannot be started or continued; the message says why."""
 
 

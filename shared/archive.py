@@ -44,6 +44,7 @@ import msgspec
 
 from shared import pulled
 from shared.atomic import fsync_dir, write_atomic
+from shared.errors import UserError
 from shared.session import MANIFEST, Manifest, SessionIdError, validate_session_id
 
 # Bump when anything that shapes the bytes changes: cached digests then stop matching.
@@ -59,7 +60,7 @@ _MAX_USTAR_MTIME = 8**11 - 1  # beyond this tobuf would add a pax mtime record
 _OPEN_FLAGS = os.O_RDONLY | getattr(os, "O_NOFOLLOW", 0) | getattr(os, "O_CLOEXEC", 0)
 
 
-class ArchiveError(ValueError):
+class ArchiveError(UserError, ValueError):
     pass
 
 

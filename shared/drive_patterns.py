@@ -18,6 +18,7 @@ import tomllib
 from dataclasses import dataclass
 from pathlib import Path
 
+from shared.errors import UserError
 from shared.textfile import read_user_text
 
 
@@ -28,7 +29,7 @@ class Segment:
     duration: float
 
 
-class ScriptError(ValueError):
+class ScriptError(UserError, ValueError):
     pass
 
 

@@ -15,8 +15,10 @@ from pathlib import Path
 import zmq.auth
 from zmq.utils import z85
 
+from shared.errors import UserError
 
-class KeyFileError(ValueError):
+
+class KeyFileError(UserError, ValueError):
     """A key file that is missing or unreadable; the message says which and what to do."""
 
 

@@ -15,6 +15,8 @@ from __future__ import annotations
 import struct
 from dataclasses import dataclass
 
+from shared.errors import LinkError
+
 
 @dataclass(frozen=True)
 class Bounds:
@@ -22,7 +24,7 @@ class Bounds:
     max_items: int
 
 
-class BoundsError(ValueError):
+class BoundsError(LinkError, ValueError):
     pass
 
 

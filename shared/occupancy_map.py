@@ -13,6 +13,8 @@ from pathlib import Path
 import numpy as np
 import numpy.typing as npt
 
+from shared.errors import InputError
+
 FloatArray = npt.NDArray[np.float64]
 
 
@@ -37,7 +39,7 @@ def _read_yaml(text: str) -> dict[str, object]:
     if yaml is not None:
         data = yaml.safe_load(text)
         if not isinstance(data, dict):
-            raise ValueError("map YAML is not a mapping")
+            raise InputError("map YAML is not a mapping")
         return {str(k): v for k, v in data.items()}
     out: dict[str, object] = {}
     for raw in text.splitlines():
@@ -67,14 +69,14 @@ def _read_pgm(path: Path) -> npt.NDArray[np.uint8]:
         while pos < len(data) and not data[pos : pos + 1].isspace():
             pos += 1
         if start == pos:
-            raise ValueError(f"{path}: truncated PGM header")
+            raise InputError(f"{path}: truncated PGM header")
         tokens.append(data[start:pos])
     pos += 1  # the single whitespace byte after maxval
     if tokens[0] != b"P5":
-        raise ValueError(f"{path}: not a binary PGM (P5), magic {tokens[0]!r}")
+        raise InputError(f"{path}: not a binary PGM (P5), magic {tokens[0]!r}")
     w, h, maxval = int(tokens[1]), int(tokens[2]), int(tokens[3])
     if maxval > 255:
-        raise ValueError(f"{path}: 16-bit PGM not supported")
+        raise InputError(f"{path}: 16-bit PGM not supported")
     pix = np.frombuffer(data, dtype=np.uint8, count=w * h, offset=pos)
     return pix.reshape(h, w)
 
@@ -88,11 +90,11 @@ def read_map_server(yaml_path: Path | str) -> MapServerMap:
         resolution = float(str(meta["resolution"]))
         origin = meta["origin"]
     except KeyError as e:
-        raise ValueError(f"{yaml_path}: missing key {e}") from None
+        raise InputError(f"{yaml_path}: missing key {e}") from None
     if not isinstance(origin, list) or len(origin) < 2:
-        raise ValueError(f"{yaml_path}: origin must be [x, y, yaw]")
+        raise InputError(f"{yaml_path}: origin must be [x, y, yaw]")
     if len(origin) > 2 and float(origin[2]) != 0.0:
-        raise ValueError(f"{yaml_path}: rotated map origins are not supported")
+        raise InputError(f"{yaml_path}: rotated map origins are not supported")
     negate = int(str(meta.get("negate", 0)))
     occ_th = float(str(meta.get("occupied_thresh", 0.65)))
     free_th = float(str(meta.get("free_thresh", 0.196)))

@@ -22,6 +22,7 @@ from typing import Annotated, Any
 import msgspec
 
 from shared import msgpack_bounds
+from shared.errors import LinkError
 
 PROTOCOL_VERSION = 1
 TELEMETRY_TOPIC = b"telemetry"
@@ -206,7 +207,7 @@ class Telemetry(msgspec.Struct):
     warnings: list[str] = []
 
 
-class ProtocolError(ValueError):
+class ProtocolError(LinkError, ValueError):
     def __init__(self, code: str, message: str) -> None:
         super().__init__(message)
         self.code = code

@@ -26,6 +26,7 @@ from pathlib import Path
 import msgspec
 
 from shared.atomic import fsync_dir, write_atomic
+from shared.errors import UserError
 
 PULLED = ".pulled.json"
 PULLED_FORMAT = 1
@@ -45,7 +46,7 @@ class PulledRecord(msgspec.Struct, forbid_unknown_fields=True):
     files: dict[str, PulledFile]
 
 
-class MergeError(ValueError):
+class MergeError(UserError, ValueError):
     """The archive cannot be merged into the folder (a name clash with a station folder)."""
 
 

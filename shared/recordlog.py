@@ -39,6 +39,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import BinaryIO
 
+from shared.errors import UserError
+
 MAGIC = b"ODOMLOG2"
 MAGIC_V1 = b"ODOMLOG1"
 SYNC = bytes.fromhex("d34f4cb2")
@@ -56,7 +58,7 @@ _MSGPACK_MAP = frozenset(range(0x80, 0x90)) | {0xDE, 0xDF}
 FrameFn = Callable[["FrameRef", memoryview], None]
 
 
-class LogFormatError(ValueError):
+class LogFormatError(UserError, ValueError):
     """The file is not a record log (no magic and not one readable frame)."""
 
 

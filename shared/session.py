@@ -20,6 +20,7 @@ import msgspec
 import numpy as np
 
 from shared.atomic import write_atomic
+from shared.errors import InputError, MissingFileError, UserError
 from shared.log_index import Entry, LogDamage, build_index, read_bodies
 from shared.records import Record, decode_record
 
@@ -33,11 +34,11 @@ SIM_TRUTH_HEADER = (
 _ID_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,79}$")
 
 
-class SessionIdError(ValueError):
+class SessionIdError(UserError, ValueError):
     pass
 
 
-class NotASessionError(ValueError):
+class NotASessionError(UserError, ValueError):
     """The path given as a session is not a session folder (a file, say)."""
 
 
@@ -119,11 +120,11 @@ def read_manifest(folder: Path) -> Manifest:
     try:
         return msgspec.json.decode(path.read_bytes(), type=Manifest)
     except FileNotFoundError:
-        raise FileNotFoundError(f"{path}: no manifest (is this a session folder?)") from None
+        raise MissingFileError(f"{path}: no manifest (is this a session folder?)") from None
     except msgspec.ValidationError as e:
-        raise ValueError(f"{path}: bad manifest: {e}") from None
+        raise InputError(f"{path}: bad manifest: {e}") from None
     except msgspec.DecodeError as e:
-        raise ValueError(f"{path}: manifest is not valid JSON: {e}") from None
+        raise InputError(f"{path}: manifest is not valid JSON: {e}") from None
 
 
 @dataclass(frozen=True)
@@ -149,7 +150,7 @@ class SessionReader:
         self.manifest = read_manifest(self.folder)
         self.log_path = self.folder / RECORDS
         if not self.log_path.is_file():
-            raise FileNotFoundError(f"{self.log_path}: session has no record log")
+            raise MissingFileError(f"{self.log_path}: session has no record log")
         self._index: tuple[list[Entry], LogDamage] | None = None
 
     def index(self) -> list[Entry]:

@@ -20,6 +20,7 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
+from shared.errors import UserError
 from shared.textfile import read_user_text
 
 ARUCO_DICTIONARIES = (
@@ -36,7 +37,7 @@ ARUCO_DICTIONARIES = (
 DEFAULT_SURVEY = Path(__file__).parent / "data" / "arena_sim.toml"
 
 
-class SurveyError(ValueError):
+class SurveyError(UserError, ValueError):
     """A survey file that cannot be used; the message names the file and the key."""
 
 

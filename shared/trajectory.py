@@ -30,13 +30,14 @@ import numpy as np
 import numpy.typing as npt
 
 from shared.atomic import write_atomic
+from shared.errors import UserError
 
 TUM_HEADER = "# timestamp tx ty tz qx qy qz qw"
 _NS_PER_S = 1_000_000_000
 _INT64_MAX = np.iinfo(np.int64).max
 
 
-class TrajectoryError(ValueError):
+class TrajectoryError(UserError, ValueError):
     """A trajectory that breaks its invariants, or a TUM file that does not parse.
 
     A ValueError, so the command lines report it as one line and exit 2 (a user's

@@ -40,6 +40,7 @@ import numpy.typing as npt
 
 from shared.atomic import write_atomic
 from shared.charuco_board import DEFAULT_BOARD, BoardSpec
+from shared.errors import UserError
 from shared.textfile import read_user_text
 
 F64 = npt.NDArray[np.float64]
@@ -53,11 +54,11 @@ FEW_IMAGES = 10
 _DIST_NAMES = ("k1", "k2", "p1", "p2", "k3")
 
 
-class CalibrationError(ValueError):
+class CameraCalibrationError(UserError, ValueError):
     """Calibration cannot proceed; the message says which input is at fault."""
 
 
-class CameraFileError(ValueError):
+class CameraFileError(UserError, ValueError):
     """A camera file that cannot be used; the message names the file and the field."""
 
 
@@ -75,28 +76,28 @@ def parse_board(text: str) -> BoardSpec:
     parts = [p.strip() for p in text.split(",")]
     usage = "SQUARES_X,SQUARES_Y,SQUARE_M,MARKER_M,DICT[,FIRST_ID], e.g. 7,5,0.04,0.03,DICT_4X4_50"
     if len(parts) not in (5, 6):
-        raise CalibrationError(f"--board {text!r}: expected {usage}")
+        raise CameraCalibrationError(f"--board {text!r}: expected {usage}")
     try:
         sx, sy = int(parts[0]), int(parts[1])
         square, marker = float(parts[2]), float(parts[3])
         first = int(parts[5]) if len(parts) == 6 else 0
     except ValueError:
-        raise CalibrationError(f"--board {text!r}: expected {usage}") from None
+        raise CameraCalibrationError(f"--board {text!r}: expected {usage}") from None
     name = parts[4].upper()
     if not name.startswith("DICT_"):
         name = f"DICT_{name}"
     if not isinstance(getattr(cv2.aruco, name, None), int):
-        raise CalibrationError(f"--board {text!r}: unknown ArUco dictionary {parts[4]!r}")
+        raise CameraCalibrationError(f"--board {text!r}: unknown ArUco dictionary {parts[4]!r}")
     if sx < 3 or sy < 3:
-        raise CalibrationError(f"--board {text!r}: a board needs at least 3 x 3 squares")
+        raise CameraCalibrationError(f"--board {text!r}: a board needs at least 3 x 3 squares")
     if not (0 < marker < square) or not math.isfinite(square):
-        raise CalibrationError(
+        raise CameraCalibrationError(
             f"--board {text!r}: need 0 < MARKER_M < SQUARE_M (metres), got {marker:g}, {square:g}"
         )
     spec = BoardSpec(sx, sy, square, marker, name, first)
     size = _dictionary_size(name)
     if first < 0 or first + spec.n_markers > size:
-        raise CalibrationError(
+        raise CameraCalibrationError(
             f"--board {text!r}: ids {first}..{first + spec.n_markers - 1} do not fit in "
             f"{name} (ids 0..{size - 1})"
         )
@@ -116,16 +117,16 @@ def collect_images(inputs: Iterable[Path]) -> list[Path]:
                 f for f in p.iterdir() if f.is_file() and f.suffix.lower() in IMAGE_SUFFIXES
             )
             if not files:
-                raise CalibrationError(
+                raise CameraCalibrationError(
                     f"{p}: no images in this folder ({', '.join(IMAGE_SUFFIXES)})"
                 )
             found.extend(files)
         elif p.is_file():
             found.append(p)
         else:
-            raise CalibrationError(f"{p}: no such file or folder")
+            raise CameraCalibrationError(f"{p}: no such file or folder")
     if not found:
-        raise CalibrationError("no images given")
+        raise CameraCalibrationError("no images given")
     return found
 
 
@@ -259,7 +260,7 @@ def calibrate(
     from the same camera mode.
     """
     if not paths:
-        raise CalibrationError("no images given")
+        raise CameraCalibrationError("no images given")
     board = spec.board()
     detector = make_detector(board)
     results: list[ImageResult] = []
@@ -279,7 +280,7 @@ def calibrate(
         if size is None:
             size, size_from = img_size, str(p)
         elif img_size != size:
-            raise CalibrationError(
+            raise CameraCalibrationError(
                 f"{p}: {img_size[0]}x{img_size[1]} pixels, but {size_from} is "
                 f"{size[0]}x{size[1]}: calibrate one camera mode at a time"
             )
@@ -296,10 +297,10 @@ def calibrate(
         pts.append(img_pts)
         used_idx.append(len(results) - 1)
     if size is None:
-        raise CalibrationError(f"none of the {len(paths)} files is a readable image")
+        raise CameraCalibrationError(f"none of the {len(paths)} files is a readable image")
     if len(objs) < MIN_IMAGES:
         showing = sum(r.corners > 0 for r in results)
-        raise CalibrationError(
+        raise CameraCalibrationError(
             f"only {len(objs)} of {len(paths)} images show enough of the board "
             f"(need {MIN_IMAGES}; {showing} show any of it); board {spec.describe()} "
             f"(marker ids {spec.ids.start}..{spec.ids.stop - 1}): is --board right? "
@@ -361,7 +362,7 @@ def calibrate(
 def write_camera(path: Path, cal: Calibration) -> None:
     path = Path(path)
     if path.parent and not path.parent.exists():
-        raise CalibrationError(f"{path}: the folder {path.parent} does not exist")
+        raise CameraCalibrationError(f"{path}: the folder {path.parent} does not exist")
     write_atomic(path, (json.dumps(cal.to_json(), indent=2) + "\n").encode())
 
 

@@ -119,11 +119,9 @@ def _warn_damaged(folder: Path, damage: LogDamage) -> None:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser(_command_of(argv)).parse_args(argv)
-    from shared.keys import KeyFileError
-    from shared.recordlog import LogFormatError
+    from shared.errors import exit_code_for
     from shared.session import report_damage_with
     from station.client import RobotError, RobotTimeout
-    from station.config import StationConfigError
 
     report_damage_with(_warn_damaged)
     try:
@@ -134,11 +132,10 @@ def main(argv: list[str] | None = None) -> int:
     except RobotTimeout as e:
         print(f"station: {e}", file=sys.stderr)
         return 3
-    except (FileNotFoundError, ValueError, LogFormatError, StationConfigError, KeyFileError) as e:
-        print(f"station: {e}", file=sys.stderr)
-        return 2
     except KeyboardInterrupt:
         return 130
+    except Exception as e:  # a user error is one line and 2; anything else a bug (a traceback)
+        return exit_code_for("station", e)
     finally:
         report_damage_with(None)
 

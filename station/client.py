@@ -22,6 +22,7 @@ from typing import Any
 
 import zmq
 
+from shared.errors import LinkError
 from shared.keys import load_public, load_secret
 from shared.protocol import (
     MAX_CHUNK_BYTES,
@@ -39,7 +40,7 @@ from station.config import StationConfig
 from station.link_diagnosis import LinkWatch, NameNotResolved, resolve
 
 
-class RobotError(RuntimeError):
+class RobotError(LinkError, RuntimeError):
     """The robot answered with an error."""
 
     def __init__(self, code: str, message: str) -> None:
@@ -48,7 +49,7 @@ class RobotError(RuntimeError):
         self.message = message
 
 
-class RobotTimeout(TimeoutError):
+class RobotTimeout(LinkError, TimeoutError):
     """No answer in time: the robot is down, unreachable, or does not accept our key."""
 
 

@@ -21,6 +21,8 @@ from typing import Annotated, Any
 
 import msgspec
 
+from shared.errors import UserError
+
 DEFAULT_DIR = Path("~/.config/odomlab")
 
 
@@ -47,7 +49,7 @@ class StationConfig(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
         return Path(self.data_dir).expanduser()
 
 
-class StationConfigError(ValueError):
+class StationConfigError(UserError, ValueError):
     pass
 
 

@@ -22,6 +22,7 @@ from rich.progress_bar import ProgressBar
 from rich.table import Table
 
 from shared.drive_patterns import Segment, SegmentPlayer, load_script, pattern
+from shared.errors import InputError
 from shared.protocol import ErrorCode
 from station.client import RobotClient, RobotError, RobotTimeout
 from station.teleop_keys import SEND_HZ
@@ -104,7 +105,7 @@ def robot_limits(client: RobotClient) -> tuple[float | None, float | None]:
 
 def check_speed_scale(scale: float) -> float:
     if not math.isfinite(scale) or not 0 < scale <= MAX_SPEED_SCALE:
-        raise ValueError(f"--speed-scale must be > 0 and <= {MAX_SPEED_SCALE:g}, got {scale}")
+        raise InputError(f"--speed-scale must be > 0 and <= {MAX_SPEED_SCALE:g}, got {scale}")
     return scale
 
 

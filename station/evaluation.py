@@ -35,6 +35,7 @@ import numpy as np
 import numpy.typing as npt
 from rich.table import Table
 
+from shared.errors import UserError
 from shared.trajectory import Trajectory, wrap_angle
 
 Alignment = Literal["none", "origin", "se2"]
@@ -51,7 +52,7 @@ DEFAULT_RPE_UNIT: RpeUnit = "m"
 LOW_MATCH_SHARE = 0.5
 
 
-class EvaluationError(ValueError):
+class EvaluationError(UserError, ValueError):
     """Two trajectories that cannot be compared as asked (a user's problem: exit 2)."""
 
 

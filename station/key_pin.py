@@ -13,13 +13,14 @@ import socket
 from pathlib import Path
 
 from shared.atomic import write_atomic
+from shared.errors import UserError
 from shared.keys import KeyFileError, fingerprint, load_public, public_key_file
 
 MAX_KEY_FILE_BYTES = 4096
 _PUBLIC = re.compile(rb'^\s*public-key\s*=\s*"([0-9A-Za-z.\-:+=^!/*?&<>()\[\]{}@%$#]{40})"', re.M)
 
 
-class PinError(ValueError):
+class PinError(UserError, ValueError):
     """A one-line reason the key could not be fetched or pinned."""
 
 

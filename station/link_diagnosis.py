@@ -20,6 +20,8 @@ from typing import Any
 import zmq
 from zmq.utils.monitor import parse_monitor_message
 
+from shared.errors import LinkError
+
 #: The fix to suggest for each finding.
 FIX_AUTH = (
     "the robot refused this station's key: authorize it on the robot with "
@@ -36,7 +38,7 @@ FIX_TIMEOUT = (
 )
 
 
-class NameNotResolved(OSError):
+class NameNotResolved(LinkError, OSError):
     pass
 
 

@@ -27,6 +27,7 @@ import cv2
 import numpy as np
 import numpy.typing as npt
 
+from shared.errors import UserError
 from shared.survey import Survey
 
 U8 = npt.NDArray[np.uint8]
@@ -46,7 +47,7 @@ _SCALE_MM = 50.0
 _NOTE = "print at 100 % (no \u201cfit to page\u201d), check the scale bar: it must measure 5 cm"
 
 
-class MarkerSheetError(ValueError):
+class MarkerSheetError(UserError, ValueError):
     """The markers cannot be laid out as asked (e.g. one is larger than the paper)."""
 
 

@@ -51,6 +51,7 @@ import msgspec
 from shared import pulled
 from shared.archive import ArchiveError, verify_and_unpack
 from shared.atomic import write_atomic
+from shared.errors import InputError
 from shared.protocol import MAX_CHUNK_BYTES, ArchiveInfo, SessionSummary, decode_reply
 from shared.session import SessionIdError, validate_session_id
 
@@ -310,9 +311,9 @@ def pull_session(
     unless ``force`` or ``delete_remote`` (``skipped`` in the result).
     """
     if not 1 <= chunk_bytes <= MAX_CHUNK_BYTES:
-        raise ValueError(f"chunk size must be 1 to {MAX_CHUNK_BYTES} bytes, not {chunk_bytes}")
+        raise InputError(f"chunk size must be 1 to {MAX_CHUNK_BYTES} bytes, not {chunk_bytes}")
     if window < 1:
-        raise ValueError(f"window must be at least 1, not {window}")
+        raise InputError(f"window must be at least 1, not {window}")
     dest = Path(dest)
     validate_session_id(session_id)
     info = open_archive(client, session_id)

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 from typing import Any
 
+from shared.errors import InputError
+
 
 def resolve_session(rows: list[dict[str, Any]], text: str) -> str:
     """The one session ``text`` names in ``rows`` (session_list's); ValueError otherwise.
@@ -19,11 +21,11 @@ def resolve_session(rows: list[dict[str, Any]], text: str) -> str:
         if len(found) == 1:
             return found[0]
         if len(found) > 1:
-            raise ValueError(
+            raise InputError(
                 f"{text!r} names {len(found)} sessions ({', '.join(found[:5])}"
                 f"{', ...' if len(found) > 5 else ''}): give more of the id"
             )
-    raise ValueError(f"no session on the robot has the id, id prefix or label {text!r}")
+    raise InputError(f"no session on the robot has the id, id prefix or label {text!r}")
 
 
 def resolve_all(rows: list[dict[str, Any]], texts: list[str]) -> list[str]:

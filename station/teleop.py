@@ -45,6 +45,7 @@ from rich.live import Live
 from rich.table import Table
 from rich.text import Text
 
+from shared.errors import UserError
 from shared.protocol import ErrorCode, Telemetry
 from station.client import RobotClient, RobotTimeout
 from station.drive_run import SignalGuard, Terminated, robot_limits, safe_call
@@ -69,7 +70,7 @@ MAX_WAIT_S = 0.05
 GAP_S = 0.25
 
 
-class TeleopError(ValueError):
+class TeleopError(UserError, ValueError):
     """Teleop cannot start (e.g. no terminal): a one-line error, exit status 2."""
 
 

@@ -14,6 +14,7 @@ from pathlib import Path
 
 from shared import pulled
 from shared.archive import ArchiveError, archive_layout, archive_sha256
+from shared.errors import InputError
 from shared.session import SessionReader, session_dir
 
 
@@ -36,7 +37,7 @@ def verify_session(folder: Path) -> Verified:
     folder = session_dir(folder)
     rec = pulled.read_record(folder)
     if rec is None:
-        raise ValueError(
+        raise InputError(
             f"{folder}: no readable {pulled.PULLED}: not a session pulled by this station "
             "(pull it again to get the robot's digest)"
         )

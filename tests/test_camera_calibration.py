@@ -24,7 +24,7 @@ from station.camera_calibration import (
     DEFAULT_BOARD,
     FEW_CORNERS,
     MIN_CORNERS,
-    CalibrationError,
+    CameraCalibrationError,
     CameraFileError,
     calibrate,
     collect_images,
@@ -203,14 +203,16 @@ def test_images_without_a_board(tmp_path: Path) -> None:
 def test_wrong_board_ids(images: Path, tmp_path: Path) -> None:
     """The sim's board (ids from 15) looked for as a board numbered from 0: a clear hint."""
     paths = sorted(images.glob("*.jpg"))[:4]
-    with pytest.raises(CalibrationError, match=r"is --board right\? .*starts at id 0"):
+    with pytest.raises(CameraCalibrationError, match=r"is --board right\? .*starts at id 0"):
         calibrate(paths, parse_board("7,5,0.04,0.03,DICT_4X4_50"))
 
 
 def test_mixed_image_sizes(images: Path, tmp_path: Path) -> None:
     small = tmp_path / "small.jpg"
     cv2.imwrite(str(small), np.full((480, 640), 128, np.uint8))
-    with pytest.raises(CalibrationError, match=r"small.jpg: 640x480 pixels, but .* is 1920x1080"):
+    with pytest.raises(
+        CameraCalibrationError, match=r"small.jpg: 640x480 pixels, but .* is 1920x1080"
+    ):
         calibrate([*sorted(images.glob("*.jpg"))[:2], small])
 
 
@@ -225,7 +227,7 @@ def test_mixed_image_sizes(images: Path, tmp_path: Path) -> None:
     ],
 )
 def test_bad_board_spec(spec: str, expected: str) -> None:
-    with pytest.raises(CalibrationError, match=expected):
+    with pytest.raises(CameraCalibrationError, match=expected):
         parse_board(spec)
 
 

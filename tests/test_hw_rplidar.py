@@ -63,7 +63,7 @@ def test_requests_and_descriptors_are_the_documented_bytes() -> None:
     info = P.Descriptor(20, P.MODE_SINGLE, P.ANS_DEVINFO).encode()
     assert info == bytes.fromhex("a55a1400000004")
     assert P.Descriptor.decode(info) == P.Descriptor(20, 0, 4)
-    with pytest.raises(P.ProtocolError):
+    with pytest.raises(P.RplidarProtocolError):
         P.Descriptor.decode(b"\xa5\x5b\x14\x00\x00\x00\x04")
     assert P.find_descriptor(b"RP LIDAR\r\n\xa5\x5a") == 10
 

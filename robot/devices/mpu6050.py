@@ -27,6 +27,7 @@ import numpy as np
 from robot.config import ImuConfig
 from robot.devices.base import DeviceStats, Health, ImuBatch
 from robot.devices.i2c import BusFactory, I2cBus, describe_error, open_bus
+from shared.errors import DeviceError
 
 GRAVITY = 9.80665
 
@@ -44,7 +45,7 @@ ACCEL_FS = {2: 0, 4: 1, 8: 2, 16: 3}
 DLPF = {260: 0, 184: 1, 94: 2, 44: 3, 21: 4, 10: 5, 5: 6}
 
 
-class ImuError(RuntimeError):
+class ImuError(DeviceError, RuntimeError):
     pass
 
 

@@ -45,6 +45,7 @@ import numpy as np
 
 from robot.devices.base import DeviceStats, Frame, Health
 from robot.devices.rate import RateMeter
+from shared.errors import DeviceError
 
 if TYPE_CHECKING:
     from robot.config import CameraConfig
@@ -88,7 +89,7 @@ class _Source:
     refused: list[str] = field(default_factory=list)
 
 
-class CameraOpenError(Exception):
+class CameraOpenError(DeviceError):
     pass
 
 

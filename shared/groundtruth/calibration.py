@@ -13,6 +13,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import numpy.typing as npt
 
+from shared.errors import UserError
 from shared.groundtruth.camera_fit import CameraFit, fit_camera
 from shared.groundtruth.detect import detect_markers, make_detector
 from shared.groundtruth.mapping import (
@@ -78,7 +79,7 @@ class Calibration:
         return sorted(self.cv.held_out)
 
 
-class CalibrationError(ValueError):
+class CalibrationError(UserError, ValueError):
     pass
 
 

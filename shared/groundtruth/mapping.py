@@ -33,6 +33,8 @@ import numpy as np
 import numpy.typing as npt
 from scipy.interpolate import RBFInterpolator
 
+from shared.errors import InputError
+
 F64 = npt.NDArray[np.float64]
 
 #: Smoothing values tried by cross-validation (the spline's inputs are metres).
@@ -190,7 +192,7 @@ def cross_validate(
     """
     ids = sorted(groups)
     if len(ids) < 5:
-        raise ValueError(f"need at least 5 floor markers to fit and cross-validate, got {len(ids)}")
+        raise InputError(f"need at least 5 floor markers to fit and cross-validate, got {len(ids)}")
     by_s: dict[float, float] = {}
     per_marker: dict[float, dict[int, float]] = {}
     for s in grid:

@@ -7,6 +7,7 @@ import json
 from pathlib import Path
 from typing import Any
 
+from shared.errors import InputError
 from station.commands.common import Console, console
 
 
@@ -44,7 +45,7 @@ def cmd_calibrate_camera(args: argparse.Namespace) -> int:
 
     spec = parse_board(args.board) if args.board else DEFAULT_BOARD
     if not args.out.parent.is_dir():  # before the slow part
-        raise ValueError(f"{args.out}: the folder {args.out.parent} does not exist")
+        raise InputError(f"{args.out}: the folder {args.out.parent} does not exist")
     paths = collect_images(args.images)
     cal = calibrate(paths, spec, tangential=args.tangential, k3=args.k3)
     write_camera(args.out, cal)

@@ -7,6 +7,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from shared.errors import InputError
 from station.commands.common import add_link_args, connect, rich_console
 
 
@@ -64,7 +65,7 @@ def cmd_drive(args: argparse.Namespace) -> int:
         from station.teleop import TeleopError, run_teleop
 
         if args.repeat_delay is not None and not 0 < args.repeat_delay <= 5:
-            raise ValueError(f"--repeat-delay must be > 0 and <= 5 s, got {args.repeat_delay}")
+            raise InputError(f"--repeat-delay must be > 0 and <= 5 s, got {args.repeat_delay}")
         if not sys.stdin.isatty():
             raise TeleopError("keyboard teleop needs a terminal (or use --pattern / --script)")
         with connect(args) as client:

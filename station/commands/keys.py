@@ -7,6 +7,7 @@ import sys
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+from shared.errors import InputError
 from station.commands.common import add_keys_dir, add_link_args, station_config
 
 if TYPE_CHECKING:
@@ -66,7 +67,7 @@ def _pin(args: argparse.Namespace, cfg: StationConfig) -> int:
     print("compare it with what `robotd keys show` prints on the robot")
     if not args.yes:
         if not sys.stdin.isatty():
-            raise ValueError(
+            raise InputError(
                 "keys pin: no terminal to confirm on: check the fingerprint, add --yes"
             )
         if input("pin this key? [y/N] ").strip().lower() not in ("y", "yes"):

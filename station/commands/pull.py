@@ -7,6 +7,7 @@ import sys
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+from shared.errors import InputError
 from station.commands.common import Console, add_link_args, connect
 
 if TYPE_CHECKING:
@@ -95,11 +96,11 @@ def _chunk_and_window(args: argparse.Namespace) -> tuple[int, int]:
     from station import pull
 
     if bool(args.ids) == bool(args.all):
-        raise ValueError("pull: give session ids or --all (not both)")
+        raise InputError("pull: give session ids or --all (not both)")
     chunk_kib = args.chunk_kib if args.chunk_kib is not None else pull.DEFAULT_CHUNK_BYTES >> 10
     window = args.window if args.window is not None else pull.DEFAULT_WINDOW
     if not 1 <= chunk_kib <= pull.MAX_CHUNK_BYTES >> 10 or not 1 <= window <= 256:
-        raise ValueError(
+        raise InputError(
             f"pull: --chunk-kib must be 1..{pull.MAX_CHUNK_BYTES >> 10}, --window 1..256"
         )
     return chunk_kib, window

@@ -6,6 +6,7 @@ import argparse
 import sys
 from typing import Any
 
+from shared.errors import InputError
 from station.commands.common import add_link_args, connect, console, print_json
 
 
@@ -69,10 +70,10 @@ def _delete_session(client: Any, row: dict[str, Any], args: argparse.Namespace) 
     """Asks first (or takes --yes); the robot itself refuses the session it is recording."""
     sid = row["id"]
     if row["state"] == "recording":
-        raise ValueError(f"session {sid} is recording: stop it first (station session stop)")
+        raise InputError(f"session {sid} is recording: stop it first (station session stop)")
     if not args.yes:
         if not sys.stdin.isatty():
-            raise ValueError(f"delete {sid}: confirm with --yes (no terminal to ask on)")
+            raise InputError(f"delete {sid}: confirm with --yes (no terminal to ask on)")
         what = (
             f"{row['label'] or 'no label'}, {row['records']} records, {row['bytes'] / 1e6:.1f} MB"
         )

@@ -7,6 +7,7 @@ import json
 from pathlib import Path
 from typing import Any
 
+from shared.errors import InputError
 from station.commands.common import console
 
 
@@ -41,7 +42,7 @@ def cmd_survey(args: argparse.Namespace) -> int:
     from shared.survey_check import check_survey
 
     if args.file.is_dir():
-        raise ValueError(f"{args.file}: is a folder, not a survey file")
+        raise InputError(f"{args.file}: is a folder, not a survey file")
     survey = load_survey(args.file)  # a file that does not parse: one line, exit 2
     problems = check_survey(survey)
     errors = sum(p.severity == "error" for p in problems)
@@ -83,7 +84,7 @@ def cmd_markers(args: argparse.Namespace) -> int:
     from station.marker_sheets import write_marker_sheets
 
     if args.file.is_dir():
-        raise ValueError(f"{args.file}: is a folder, not a survey file")
+        raise InputError(f"{args.file}: is a folder, not a survey file")
     survey = load_survey(args.file)
     paths = write_marker_sheets(survey, args.out, fmt=args.format, dpi=args.dpi, paper=args.paper)
     n = 1 + len(survey.floor_markers)

@@ -12,6 +12,8 @@ import webbrowser
 from pathlib import Path
 from typing import Any
 
+from shared.errors import InputError
+
 DEFAULT_LISTEN = "127.0.0.1:8765"
 
 
@@ -27,7 +29,7 @@ def parse_listen(text: str) -> tuple[str, int]:
         if not 0 <= number <= 65535:
             raise ValueError
     except ValueError:
-        raise ValueError(
+        raise InputError(
             f"--listen: expected ADDR:PORT with an IP address, e.g. 0.0.0.0:8765, got {text!r}"
         ) from None
     return host, number
@@ -90,7 +92,7 @@ async def _serve(args: argparse.Namespace, cfg: object, host: str, port: int) ->
     except OSError as e:  # the port is taken, or the address is not this machine's
         await runner.cleanup()
         await hub.close()
-        raise ValueError(f"--listen {host}:{port}: {e.strerror or e}") from None
+        raise InputError(f"--listen {host}:{port}: {e.strerror or e}") from None
     bound = runner.addresses[0][1] if runner.addresses else port
     shown = f"[{host}]" if ":" in host else host
     url = f"http://{shown}:{bound}/?token={token}"

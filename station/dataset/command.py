@@ -10,6 +10,7 @@ from typing import Any
 from rich.console import Console
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 
+from shared.errors import InputError
 from shared.session import read_manifest
 from station.report.schedule import default_workers, executor
 
@@ -37,14 +38,14 @@ def cmd_dataset(args: argparse.Namespace) -> int:
     from station.odometry.methods import METHODS
 
     if args.workers < 1:
-        raise ValueError(f"--workers must be >= 1, got {args.workers}")
+        raise InputError(f"--workers must be >= 1, got {args.workers}")
     if args.out.exists() and not args.out.is_dir():
-        raise ValueError(f"{args.out}: exists and is not a folder")
+        raise InputError(f"{args.out}: exists and is not a folder")
     ids: dict[str, Path] = {}
     for s in args.sessions:  # before the slow part: every folder a session, no id twice
         sid = read_manifest(s).id
         if sid in ids:
-            raise ValueError(f"{s}: the same session as {ids[sid]} (id {sid})")
+            raise InputError(f"{s}: the same session as {ids[sid]} (id {sid})")
         ids[sid] = s
     args.out.mkdir(parents=True, exist_ok=True)
     console = Console(stderr=True)

@@ -34,6 +34,7 @@ import pyarrow.parquet as pq
 
 from shared import recordlog
 from shared.atomic import write_atomic
+from shared.errors import InputError
 from shared.records import ENCODER_CHANNELS, decode_record
 from shared.session import SessionReader
 from shared.trajectory import Trajectory
@@ -112,7 +113,7 @@ def _records(reader: SessionReader) -> tuple[dict[str, Any], dict[str, list[Any]
             raw["angles"].append(angles)
             raw["ranges"].append(ranges)
     if not cols["seq"]:
-        raise ValueError(f"{reader.folder}: the session has no records")
+        raise InputError(f"{reader.folder}: the session has no records")
     return cols, raw
 
 

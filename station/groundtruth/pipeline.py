@@ -20,6 +20,7 @@ import cv2
 import numpy as np
 import numpy.typing as npt
 
+from shared.errors import InputError, UserError
 from shared.groundtruth.calibration import Calibration, calibrate, observe_floor
 from shared.groundtruth.detect import detect_markers, make_detector
 from shared.groundtruth.mapping import Intrinsics
@@ -208,7 +209,7 @@ def run_random_access(
 ) -> GroundTruth:
     n = len(source.times_ns)
     if n == 0:
-        raise ValueError(f"{source.name}: no camera frames")
+        raise InputError(f"{source.name}: no camera frames")
     warnings: list[str] = []
     times = source.times_ns
     dets = detect_all(source, survey, opts, progress)
@@ -316,7 +317,7 @@ def run_video(
     )
 
 
-class RobotMarkerNotFound(ValueError):
+class RobotMarkerNotFound(UserError, ValueError):
     """Not once: the survey's robot marker id (or dictionary) is wrong, or the robot was away."""
 
 

@@ -20,6 +20,7 @@ import numpy as np
 import numpy.typing as npt
 
 from shared import recordlog
+from shared.errors import UserError
 from shared.records import decode_record
 from shared.session import SessionReader
 from shared.survey import Survey, parse_survey
@@ -28,7 +29,7 @@ U8 = npt.NDArray[np.uint8]
 IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff")
 
 
-class SourceError(ValueError):
+class SourceError(UserError, ValueError):
     pass
 
 

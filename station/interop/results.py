@@ -14,6 +14,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from shared.errors import InputError, MissingFileError
 from shared.trajectory import Trajectory, read_tum
 
 
@@ -42,7 +43,7 @@ class ProcessResults:
             if name in (m.name, m.slug):
                 return m
         names = ", ".join(m.name for m in self.methods) or "none"
-        raise ValueError(f"no results for method {name!r} (processed: {names})")
+        raise InputError(f"no results for method {name!r} (processed: {names})")
 
 
 def slug(name: str) -> str:
@@ -56,9 +57,9 @@ def load_results(results_dir: Path, session: Path) -> ProcessResults:
     try:
         doc = json.loads(doc_path.read_text())
     except FileNotFoundError:
-        raise FileNotFoundError(f"{doc_path}: no results (run station process first)") from None
+        raise MissingFileError(f"{doc_path}: no results (run station process first)") from None
     except json.JSONDecodeError as e:
-        raise ValueError(f"{doc_path}: not valid JSON: {e}") from None
+        raise InputError(f"{doc_path}: not valid JSON: {e}") from None
     entry = _entry(doc, session, doc_path)
     folder = results_dir / Path(entry["folder"]).name
     gt = read_tum(folder / "groundtruth.tum")
@@ -83,8 +84,8 @@ def load_results(results_dir: Path, session: Path) -> ProcessResults:
 def _entry(doc: dict[str, Any], session: Path, where: Path) -> dict[str, Any]:
     sessions = doc.get("sessions") if isinstance(doc, dict) else None
     if not isinstance(sessions, list):
-        raise ValueError(f"{where}: sessions: missing (not a station process results file)")
+        raise InputError(f"{where}: sessions: missing (not a station process results file)")
     for s in sessions:
         if Path(s.get("folder", "")).name == session.name:
             return dict(s)
-    raise ValueError(f"{where}: no results for the session {session.name}")
+    raise InputError(f"{where}: no results for the session {session.name}")

@@ -47,6 +47,7 @@ from rosbags.interfaces import (
 )
 from rosbags.rosbag2 import StoragePlugin, Writer
 
+from shared.errors import InputError
 from shared.session import Manifest, SessionReader
 from shared.trajectory import Trajectory
 from station.interop import messages as m
@@ -121,9 +122,9 @@ def write_rosbag2(
     Returns the message count per topic.
     """
     if out.exists():
-        raise ValueError(f"{out}: already exists (a bag is written into a new folder)")
+        raise InputError(f"{out}: already exists (a bag is written into a new folder)")
     if not out.parent.is_dir():
-        raise ValueError(f"{out}: the folder {out.parent} does not exist")
+        raise InputError(f"{out}: the folder {out.parent} does not exist")
     reader = SessionReader(folder)
     # rosbags makes the bag's folder and names its file after it: a hidden parent holds the
     # bag under its final name until it is whole

@@ -29,6 +29,7 @@ import cv2
 import numpy as np
 
 from shared import __version__
+from shared.errors import MissingFileError, UserError
 from shared.reading_at import reading_at
 from shared.recordlog import LogWriter
 from shared.records import (
@@ -65,7 +66,7 @@ ROLE_TYPES: dict[str, tuple[str, ...]] = {
 Progress = Callable[[int, int], None]
 
 
-class RosbagImportError(ValueError):
+class RosbagImportError(UserError, ValueError):
     """A bag that cannot become a session (one line, exit 2)."""
 
 
@@ -278,7 +279,7 @@ def import_rosbag(
     if out.exists():
         raise RosbagImportError(f"{out}: already exists")
     if not bag.exists():
-        raise FileNotFoundError(f"{bag}: no such bag")
+        raise MissingFileError(f"{bag}: no such bag")
     if not math.isfinite(joint_scale) or joint_scale <= 0:
         raise RosbagImportError(f"--joint-scale must be > 0, got {joint_scale}")
     survey_raw = load_survey(survey).raw  # a bad survey: one line naming the file

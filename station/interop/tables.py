@@ -20,6 +20,7 @@ from typing import Any
 
 import numpy as np
 
+from shared.errors import InputError
 from shared.session import SessionReader
 from shared.trajectory import Trajectory, write_tum
 from station.interop.results import ProcessResults
@@ -42,9 +43,9 @@ class _Table:
 
 def _new_folder(out: Path) -> Path:
     if out.exists():
-        raise ValueError(f"{out}: already exists (the export goes into a new folder)")
+        raise InputError(f"{out}: already exists (the export goes into a new folder)")
     if not out.parent.is_dir():
-        raise ValueError(f"{out}: the folder {out.parent} does not exist")
+        raise InputError(f"{out}: the folder {out.parent} does not exist")
     return Path(tempfile.mkdtemp(dir=out.parent, prefix=f".{out.name}.", suffix=".partial"))
 
 
@@ -164,7 +165,7 @@ def session_trajectories(folder: Path, results: ProcessResults | None) -> dict[s
         return {name: traj for name, _frame, traj in _trajectories(results)}
     truth = SessionReader(folder).sim_truth()
     if truth is None:
-        raise ValueError(
+        raise InputError(
             f"{folder}: no trajectories to export: give --results (a station process folder)"
         )
     return {"sim_truth": Trajectory(truth.t_ns, truth.x, truth.y, truth.theta)}

@@ -12,6 +12,7 @@ import sys
 import time
 from pathlib import Path
 
+from shared.errors import MissingFileError
 from station.learned.data import SENSOR_SETS, SIM, VARIANTS, LearnedError
 
 _DEFAULTS = {"epochs": 60, "batch_size": 1024, "lr": 3e-3, "seed": 0, "threads": 2}
@@ -97,7 +98,7 @@ def resolve_gt(sessions: list[Path], gts: list[str] | None) -> list[str | Path]:
         elif p.exists():
             out.append(p)
         else:
-            raise FileNotFoundError(f"{v}: no such ground-truth file (nor {inside})")
+            raise MissingFileError(f"{v}: no such ground-truth file (nor {inside})")
     files = [g for g in out if isinstance(g, Path)]
     if len(set(files)) < len(files):
         raise LearnedError(
@@ -139,11 +140,11 @@ def run_train(args: argparse.Namespace) -> int:
         raise LearnedError(str(e)) from None
     for s in args.sessions:
         if not s.is_dir():
-            raise FileNotFoundError(f"{s}: no such session folder")
+            raise MissingFileError(f"{s}: no such session folder")
     paths = model_paths(args.out, sensor_sets)
     for p in paths:
         if not p.parent.is_dir():
-            raise FileNotFoundError(f"{p.parent}: no such folder for the model file")
+            raise MissingFileError(f"{p.parent}: no such folder for the model file")
     t0 = time.perf_counter()
     from station.learned.parquet import ParquetRecords, is_dataset
 

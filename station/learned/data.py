@@ -29,6 +29,7 @@ import msgspec
 import numpy as np
 import numpy.typing as npt
 
+from shared.errors import MissingFileError, UserError
 from shared.records import ENCODER_CHANNELS
 from shared.session import SessionReader
 from shared.trajectory import Trajectory, TrajectoryError, read_tum, wrap_angle
@@ -52,7 +53,7 @@ _ENCODERS = {
 _IMU_NAMES = ("gyro_x", "gyro_y", "gyro_z", "accel_x", "accel_y", "accel_z")
 
 
-class LearnedError(ValueError):
+class LearnedError(UserError, ValueError):
     """Data, ground truth or a model the learned odometry cannot use (one line, exit 2)."""
 
 
@@ -249,7 +250,7 @@ def read_gt_file(path: Path) -> Trajectory:
     """A ground-truth file: ``.csv`` as :func:`read_gt_csv`, anything else as TUM."""
     path = Path(path)
     if not path.exists():
-        raise FileNotFoundError(f"{path}: no such ground-truth file")
+        raise MissingFileError(f"{path}: no such ground-truth file")
     if path.suffix.lower() == ".csv":
         return read_gt_csv(path)
     return read_tum(path)
@@ -285,7 +286,7 @@ def load_session_data(
     """
     folder = Path(folder)
     if not folder.is_dir():
-        raise FileNotFoundError(f"{folder}: no such session folder")
+        raise MissingFileError(f"{folder}: no such session folder")
     reader = SessionReader(folder)
     seq, t_ns, counts, imu = _read_records(reader)
     m = reader.manifest

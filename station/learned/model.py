@@ -43,6 +43,7 @@ import torch
 from torch import nn
 
 from shared.atomic import write_atomic
+from shared.errors import MissingFileError
 from station.learned.data import SENSOR_SETS, VARIANTS, LearnedError, sensor_input_names
 
 FloatArray = npt.NDArray[np.float64]
@@ -336,7 +337,7 @@ def load_model(path: Path | str) -> LearnedModel:
     """
     path = Path(path)
     if not path.exists():
-        raise FileNotFoundError(f"{path}: no such model file")
+        raise MissingFileError(f"{path}: no such model file")
     if path.is_dir():
         raise ModelFileError(f"{path}: is a folder, not a model file")
     try:

@@ -31,6 +31,7 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
+from shared.errors import InputError
 from shared.trajectory import Trajectory
 from station.evaluation import EvaluationError, evaluate
 from station.learned.data import SIM, LearnedError, SessionData, load_session_data, sensor_inputs
@@ -73,7 +74,7 @@ def cut_paths(data: SessionData, length: int = PATH_SAMPLES) -> list[tuple[int, 
     stretch that do not fill a whole path are left out.
     """
     if length < 3:
-        raise ValueError("a path needs at least 3 samples (two start poses and one step)")
+        raise InputError("a path needs at least 3 samples (two start poses and one step)")
     n = len(data)
     ok = np.all(np.isfinite(data.gt), axis=1)
     ok &= np.all(np.isfinite(data.counts), axis=1) & np.all(np.isfinite(data.gyro), axis=1)

@@ -25,6 +25,7 @@ import numpy as np
 import numpy.typing as npt
 import torch
 
+from shared.errors import InputError
 from station.learned.data import LearnedError, SessionData, parse_sensors, sensor_inputs
 from station.learned.model import (
     LearnedModel,
@@ -53,9 +54,9 @@ class TrainConfig:
 
     def __post_init__(self) -> None:
         if self.epochs < 1 or self.batch_size < 1 or self.threads < 1:
-            raise ValueError("epochs, batch size and threads must be at least 1")
+            raise InputError("epochs, batch size and threads must be at least 1")
         if not (self.lr > 0 and self.lr_final > 0):
-            raise ValueError("learning rates must be > 0")
+            raise InputError("learning rates must be > 0")
 
 
 @dataclass(frozen=True)

@@ -25,13 +25,14 @@ from typing import IO
 
 import numpy as np
 
+from shared.errors import UserError
 from station.lidar.scans import FloatArray, Scan2D
 
 #: readings at or beyond this are "no return" in FLASER logs (SICK maxima 50, 81.9 m)
 DEFAULT_MAX_RANGE = 49.9
 
 
-class CarmenFormatError(ValueError):
+class CarmenFormatError(UserError, ValueError):
     """A malformed line; the message starts with ``file:line:`` (one line for the CLI)."""
 
 

@@ -7,6 +7,7 @@ import json
 from pathlib import Path
 from typing import Any
 
+from shared.errors import MissingFileError
 from shared.trajectory import Trajectory, write_tum
 
 
@@ -31,7 +32,7 @@ def run_import(args: argparse.Namespace) -> int:
     from station.lidar.carmen import read_carmen, scan_times_ns
 
     if not args.file.is_file():
-        raise FileNotFoundError(f"{args.file}: no such log file")
+        raise MissingFileError(f"{args.file}: no such log file")
     log = read_carmen(args.file)  # malformed: "file:line: ...", exit 2
     info = log.summary()
     t = scan_times_ns(log.scans)

@@ -15,6 +15,7 @@ from typing import Any
 
 import numpy as np
 
+from shared.errors import InputError
 from shared.session import SessionReader
 from shared.trajectory import Trajectory, read_tum
 from station.lidar.carmen import read_carmen
@@ -52,7 +53,7 @@ def _session_trajectory(folder: Path, poses: str) -> Trajectory:
     if poses in ("", "truth"):
         truth = SessionReader(folder).sim_truth()
         if truth is None:
-            raise ValueError(f"{folder}: no simulation truth: pass --poses FILE.tum or a method")
+            raise InputError(f"{folder}: no simulation truth: pass --poses FILE.tum or a method")
         return Trajectory(truth.t_ns, truth.x, truth.y, truth.theta)
     if poses.endswith(".tum") or Path(poses).is_file():
         return read_tum(Path(poses))
@@ -102,7 +103,7 @@ def cmd_map(args: argparse.Namespace) -> int:
     if src.is_dir():
         scans = session_scans(src)
         if not scans:
-            raise ValueError(f"{src}: the session has no LiDAR scans")
+            raise InputError(f"{src}: the session has no LiDAR scans")
         t = np.array([s.t_ns for s in scans], dtype=np.int64)
         traj = _session_trajectory(src, args.poses)
         poses = poses_at(traj, t)
@@ -112,7 +113,7 @@ def cmd_map(args: argparse.Namespace) -> int:
         log = read_carmen(src)
         scans = log.scans
         if not scans:
-            raise ValueError(f"{src}: neither a session folder nor a CARMEN log with scans")
+            raise InputError(f"{src}: neither a session folder nor a CARMEN log with scans")
         if args.poses not in ("", "log"):
             poses = _log_poses(src, scans, args.poses)
         else:
@@ -120,7 +121,7 @@ def cmd_map(args: argparse.Namespace) -> int:
         label = args.poses or "the log's corrected poses"
     keep = np.flatnonzero(np.isfinite(poses).all(axis=1))
     if len(keep) == 0:
-        raise ValueError(f"{src}: no scan has a pose from {label}")
+        raise InputError(f"{src}: no scan has a pose from {label}")
     kept = [scans[i] for i in keep]
     pose_list = [tuple(float(v) for v in poses[i]) for i in keep]
     grid = OccupancyGrid.from_scans(

@@ -34,6 +34,7 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
+from shared.errors import MissingFileError, UserError
 from shared.records import ENCODER_CHANNELS
 from shared.session import SessionReader
 from shared.trajectory import Trajectory
@@ -44,7 +45,7 @@ IntArray = npt.NDArray[np.int64]
 Pose = tuple[float, float, float]
 
 
-class OdometryError(ValueError):
+class OdometryError(UserError, ValueError):
     """A source or a parameter the methods cannot work with (one line for the user)."""
 
 
@@ -229,7 +230,7 @@ def load_source(path: Path) -> OdometryInput:
     """The one place that turns a SOURCE argument into streams: a session folder or a log."""
     path = Path(path)
     if not path.exists():
-        raise FileNotFoundError(f"{path}: no such session folder or log file")
+        raise MissingFileError(f"{path}: no such session folder or log file")
     if path.is_dir():
         return load_session(path)
     return load_carmen(path)

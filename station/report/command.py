@@ -11,6 +11,7 @@ from rich.console import Console
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 from rich.table import Table
 
+from shared.errors import InputError
 from shared.session import read_manifest
 from station.odometry.methods import METHODS, get_method
 from station.report.collect import summary_row
@@ -72,7 +73,7 @@ def cmd_process(args: argparse.Namespace) -> int:
         # the first of several is the calibration session (only when it is needed)
         cal_session, sessions = sessions[0], sessions[1:]
     if args.workers < 1:
-        raise ValueError(f"--workers must be >= 1, got {args.workers}")
+        raise InputError(f"--workers must be >= 1, got {args.workers}")
     out: Path = args.out
     out.mkdir(parents=True, exist_ok=True)
     job = Processing(sessions, cal_session, args.camera, list(args.model), methods, out)

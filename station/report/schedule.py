@@ -31,6 +31,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, TypeVar
 
+from shared.errors import UserError
 from station.odometry import calibrated as calib
 from station.odometry.methods import METHODS
 from station.report import tasks
@@ -42,7 +43,7 @@ Done = Callable[[int, str], None]  # (row, what finished): for the progress disp
 CONNECT_TIMEOUT_S = 10
 
 
-class SchedulerError(ValueError):
+class SchedulerError(UserError, ValueError):
     """The Dask scheduler given cannot be reached (one line for the user)."""
 
 

@@ -21,6 +21,7 @@ import numpy as np
 from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
 
 from shared.atomic import write_atomic
+from shared.errors import InputError
 from shared.trajectory import write_tum
 
 
@@ -52,7 +53,7 @@ def cmd_slam(args: argparse.Namespace) -> int:
     from station.odometry.source import load_source
 
     if args.particles < 1:
-        raise ValueError(f"--particles must be >= 1, got {args.particles}")
+        raise InputError(f"--particles must be >= 1, got {args.particles}")
     data = load_source(args.source)
     data.require_scans("SLAM")
     if args.odometry != "none":

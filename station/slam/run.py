@@ -16,6 +16,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from shared.errors import InputError
 from shared.trajectory import Trajectory
 from station.lidar.deskew import deskew_along
 from station.lidar.icp import se2_matrix, se2_params
@@ -97,7 +98,7 @@ def _held(traj: Trajectory, t_ns: np.ndarray) -> Trajectory:
     p = poses_at(traj, t_ns)
     ok = np.flatnonzero(np.isfinite(p).all(axis=1))
     if len(ok) == 0:
-        raise ValueError("the odometry does not overlap the scans in time")
+        raise InputError("the odometry does not overlap the scans in time")
     idx = np.clip(np.searchsorted(ok, np.arange(len(p))), 0, len(ok) - 1)
     p = p[ok[idx]]
     return Trajectory(t_ns, p[:, 0], p[:, 1], p[:, 2])
@@ -128,9 +129,9 @@ def run_slam(
 ) -> SlamResult:
     """SLAM over ``scans``; ``front`` is a front end's result already computed (the bench)."""
     if method not in METHODS:
-        raise ValueError(f"unknown SLAM method {method!r} (one of {', '.join(METHODS)})")
+        raise InputError(f"unknown SLAM method {method!r} (one of {', '.join(METHODS)})")
     if len(scans) < 2:
-        raise ValueError(f"SLAM needs at least 2 scans, has {len(scans)}")
+        raise InputError(f"SLAM needs at least 2 scans, has {len(scans)}")
     t_ns = np.asarray(t_ns, dtype=np.int64)
     progress = progress or PROGRESS
     t0 = time.perf_counter()

@@ -28,6 +28,8 @@ from __future__ import annotations
 import struct
 from dataclasses import dataclass
 
+from shared.errors import DeviceError
+
 PROTOCOL_VERSION = 1
 MSG_HELLO = 0x01
 MSG_SAMPLE = 0x02
@@ -41,7 +43,7 @@ CRC = struct.Struct("<H")
 MAX_FRAME = 64
 
 
-class FrameError(ValueError):
+class FrameError(DeviceError, ValueError):
     """A frame that cannot be used; ``kind`` is the counter it goes to."""
 
     def __init__(self, kind: str, msg: str) -> None:

@@ -69,7 +69,7 @@ from robot.devices.rplidar.protocol import (
     DeviceInfo,
     Node,
     NodeStream,
-    ProtocolError,
+    RplidarProtocolError,
     find_descriptor,
     motor_pwm_request,
     request,
@@ -390,7 +390,7 @@ class Rplidar:
         while not self._stop.is_set():
             try:
                 rest = self._start_scan(ser)
-            except (_NoAnswer, _DeviceFault, ProtocolError) as e:
+            except (_NoAnswer, _DeviceFault, RplidarProtocolError) as e:
                 if isinstance(e, _NoAnswer):
                     self.stats.extra["no_answer"] += 1
                 log.warning("RPLIDAR on %s: %s", self.port, e)
@@ -431,7 +431,7 @@ class Rplidar:
         ser.write(request(CMD_SCAN))
         desc, rest = self._descriptor(ser, "SCAN")
         if (desc.size, desc.mode, desc.type) != (NODE_LEN, MODE_MULTI, ANS_MEASUREMENT):
-            raise ProtocolError(f"SCAN answered with {desc}, not a node stream")
+            raise RplidarProtocolError(f"SCAN answered with {desc}, not a node stream")
         self._stream.reset(locked=True)
         self._revs.reset(count=False)
         with self._lock:
@@ -470,7 +470,7 @@ class Rplidar:
         ser.write(request(cmd))
         desc, data = self._descriptor(ser, name)
         if (desc.type, desc.size, desc.mode) != (answer_type, size, MODE_SINGLE):
-            raise ProtocolError(f"{name} answered with {desc}")
+            raise RplidarProtocolError(f"{name} answered with {desc}")
         deadline = self._now() + self._answer_timeout_ns
         while len(data) < size:
             if self._now() > deadline:

@@ -35,6 +35,8 @@ from __future__ import annotations
 import struct
 from dataclasses import dataclass
 
+from shared.errors import DeviceError
+
 SYNC = 0xA5
 SYNC2 = 0x5A
 CMD_HAS_PAYLOAD = 0x80
@@ -85,7 +87,7 @@ _HEALTH = struct.Struct("<BH")
 SCAN_DESCRIPTOR = b"\xa5\x5a\x05\x00\x00\x40\x81"
 
 
-class ProtocolError(ValueError):
+class RplidarProtocolError(DeviceError, ValueError):
     """An answer that does not fit the request (wrong type, size or mode)."""
 
 
@@ -119,7 +121,7 @@ class Descriptor:
     def decode(cls, raw: bytes) -> Descriptor:
         s1, s2, size_mode, typ = _DESC.unpack(raw[:DESCRIPTOR_LEN])
         if (s1, s2) != (SYNC, SYNC2):
-            raise ProtocolError(f"not a descriptor: {raw[:DESCRIPTOR_LEN].hex(' ')}")
+            raise RplidarProtocolError(f"not a descriptor: {raw[:DESCRIPTOR_LEN].hex(' ')}")
         return cls(size_mode & 0x3FFFFFFF, size_mode >> 30, typ)
 
 
