@@ -210,18 +210,31 @@ def _check_shape(survey: Survey, i: int, m: FloorMarker) -> list[Problem]:
 
 def check_survey(survey: Survey) -> list[Problem]:
     """Every problem found, errors and warnings: marker by marker, then pairs of markers."""
-    problems: list[Problem] = []
+    problems = _check_header(survey)
+    raw = survey.raw.get("floor_markers", [])
+    first_with: dict[int, int] = {}
+    for i, m in enumerate(survey.floor_markers):
+        explicit = i < len(raw) and isinstance(raw[i], dict) and "corners" in raw[i]
+        problems.extend(_check_marker(survey, i, m, first_with, explicit))
+    problems.extend(_check_pairs(survey))
+    return problems
+
+
+def _id_range_message(survey: Survey, marker_id: int) -> str | None:
+    """Why ``marker_id`` is not in the survey's dictionary (None when it is, or is unknown)."""
     n_ids, _ = DICTIONARY_SIZES.get(survey.dictionary, (0, 0))
+    if n_ids and not 0 <= marker_id < n_ids:
+        return f"id {marker_id} is not in {survey.dictionary} (ids 0..{n_ids - 1})"
+    return None
+
+
+def _check_header(survey: Survey) -> list[Problem]:
+    """The robot marker's id, and whether there are floor markers at all."""
+    problems: list[Problem] = []
     rm = survey.robot_marker
-    if n_ids and not 0 <= rm.id < n_ids:
-        problems.append(
-            Problem(
-                "error",
-                f"robot_marker (id {rm.id})",
-                f"id {rm.id} is not in {survey.dictionary} (ids 0..{n_ids - 1})",
-                "id_range",
-            )
-        )
+    bad_id = _id_range_message(survey, rm.id)
+    if bad_id:
+        problems.append(Problem("error", f"robot_marker (id {rm.id})", bad_id, "id_range"))
     if not survey.floor_markers:
         problems.append(
             Problem(
@@ -231,92 +244,91 @@ def check_survey(survey: Survey) -> list[Problem]:
                 "no_markers",
             )
         )
+    return problems
 
-    raw = survey.raw.get("floor_markers", [])
-    first_with: dict[int, int] = {}
-    valid_shape: list[bool] = []
-    for i, m in enumerate(survey.floor_markers):
-        where = _where(i, m)
-        if m.id in first_with:
-            j = first_with[m.id]
-            problems.append(
-                Problem(
-                    "error", where, f"id {m.id} is also used by floor_markers[{j}]", "duplicate_id"
-                )
-            )
-        else:
-            first_with[m.id] = i
-        if m.id == rm.id:
-            problems.append(
-                Problem(
-                    "error",
-                    where,
-                    f"id {m.id} is the robot marker's id: the robot and this marker would be "
-                    "confused",
-                    "robot_id",
-                )
-            )
-        if n_ids and not 0 <= m.id < n_ids:
-            problems.append(
-                Problem(
-                    "error",
-                    where,
-                    f"id {m.id} is not in {survey.dictionary} (ids 0..{n_ids - 1}): it can "
-                    "never be detected",
-                    "id_range",
-                )
-            )
-        explicit = i < len(raw) and isinstance(raw[i], dict) and "corners" in raw[i]
-        shape = _check_shape(survey, i, m) if explicit else []
-        problems.extend(shape)
-        valid_shape.append(_is_convex(m.corners))
-        arena = survey.arena
-        c = m.corners
-        outside = (c[:, 0] < 0) | (c[:, 0] > arena.width) | (c[:, 1] < 0) | (c[:, 1] > arena.height)
-        if outside.any():
-            how = "lies outside" if outside.all() else "reaches outside"
-            problems.append(
-                Problem(
-                    "warning",
-                    where,
-                    f"{how} the arena (0..{arena.width:g} x 0..{arena.height:g} m): "
-                    f"centre ({m.center[0]:.3f}, {m.center[1]:.3f}) m",
-                    "outside_arena",
-                )
-            )
 
+def _check_marker(
+    survey: Survey, i: int, m: FloorMarker, first_with: dict[int, int], explicit: bool
+) -> list[Problem]:
+    """One floor marker: its id (unique, not the robot's, in the dictionary), shape, place.
+
+    ``first_with`` maps each id seen so far to its first marker's index (updated here).
+    """
+    problems: list[Problem] = []
+    where = _where(i, m)
+    if m.id in first_with:
+        j = first_with[m.id]
+        problems.append(
+            Problem("error", where, f"id {m.id} is also used by floor_markers[{j}]", "duplicate_id")
+        )
+    else:
+        first_with[m.id] = i
+    if m.id == survey.robot_marker.id:
+        problems.append(
+            Problem(
+                "error",
+                where,
+                f"id {m.id} is the robot marker's id: the robot and this marker would be confused",
+                "robot_id",
+            )
+        )
+    bad_id = _id_range_message(survey, m.id)
+    if bad_id:
+        problems.append(Problem("error", where, f"{bad_id}: it can never be detected", "id_range"))
+    if explicit:
+        problems.extend(_check_shape(survey, i, m))
+    outside = _outside_arena(survey, m)
+    if outside:
+        problems.append(Problem("warning", where, outside, "outside_arena"))
+    return problems
+
+
+def _outside_arena(survey: Survey, m: FloorMarker) -> str | None:
+    """How ``m`` goes past the arena's edges (None when it lies inside)."""
+    arena, c = survey.arena, m.corners
+    outside = (c[:, 0] < 0) | (c[:, 0] > arena.width) | (c[:, 1] < 0) | (c[:, 1] > arena.height)
+    if not outside.any():
+        return None
+    how = "lies outside" if outside.all() else "reaches outside"
+    return (
+        f"{how} the arena (0..{arena.width:g} x 0..{arena.height:g} m): "
+        f"centre ({m.center[0]:.3f}, {m.center[1]:.3f}) m"
+    )
+
+
+def _check_pairs(survey: Survey) -> list[Problem]:
+    """Every pair of convex markers: overlapping, or closer than one module's quiet zone."""
     markers = survey.floor_markers
+    convex = [_is_convex(m.corners) for m in markers]
+    problems: list[Problem] = []
     for i in range(len(markers)):
         for j in range(i + 1, len(markers)):
-            if not (valid_shape[i] and valid_shape[j]):
-                continue
-            a, b = markers[i], markers[j]
-            reach = float(np.max(np.linalg.norm(a.corners - a.center, axis=1))) + float(
-                np.max(np.linalg.norm(b.corners - b.center, axis=1))
-            )
-            gap = max(module_size(survey, a.size), module_size(survey, b.size))
-            if float(np.linalg.norm(a.center - b.center)) > reach + 2 * gap:
-                continue  # far apart: the common case, and cheap
-            area = overlap_area(a.corners, b.corners)
-            if area > 0:
-                problems.append(
-                    Problem(
-                        "error",
-                        _where(j, b),
-                        f"overlaps {_where(i, a)} by {area * 1e4:.1f} cm²",
-                        "overlap",
-                    )
-                )
-                continue
-            # Each marker needs a white quiet zone of one module around it.
-            if gap_between(a.corners, b.corners) < gap:
-                problems.append(
-                    Problem(
-                        "warning",
-                        _where(j, b),
-                        f"closer to {_where(i, a)} than one module ({gap * 1000:.0f} mm): "
-                        "the white quiet zone the detector needs is missing",
-                        "quiet_zone",
-                    )
-                )
+            if convex[i] and convex[j]:
+                problem = _check_pair(survey, i, markers[i], j, markers[j])
+                if problem is not None:
+                    problems.append(problem)
     return problems
+
+
+def _check_pair(survey: Survey, i: int, a: FloorMarker, j: int, b: FloorMarker) -> Problem | None:
+    reach = float(np.max(np.linalg.norm(a.corners - a.center, axis=1))) + float(
+        np.max(np.linalg.norm(b.corners - b.center, axis=1))
+    )
+    gap = max(module_size(survey, a.size), module_size(survey, b.size))
+    if float(np.linalg.norm(a.center - b.center)) > reach + 2 * gap:
+        return None  # far apart: the common case, and cheap
+    area = overlap_area(a.corners, b.corners)
+    if area > 0:
+        return Problem(
+            "error", _where(j, b), f"overlaps {_where(i, a)} by {area * 1e4:.1f} cm²", "overlap"
+        )
+    # Each marker needs a white quiet zone of one module around it.
+    if gap_between(a.corners, b.corners) < gap:
+        return Problem(
+            "warning",
+            _where(j, b),
+            f"closer to {_where(i, a)} than one module ({gap * 1000:.0f} mm): "
+            "the white quiet zone the detector needs is missing",
+            "quiet_zone",
+        )
+    return None
