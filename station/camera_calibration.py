@@ -261,57 +261,97 @@ def calibrate(
     """
     if not paths:
         raise CameraCalibrationError("no images given")
+    found = _detect_all(paths, spec)
+    size = _require_enough(found, paths, spec)
+    rms, K, dist, std = _solve(found, size, tangential=tangential, k3=k3)
+    _flag_high_errors(found)
+    return Calibration(
+        width=size[0],
+        height=size[1],
+        K=K,
+        dist=dist,
+        rms_px=rms,
+        board=spec,
+        images=found.results,
+        std=std,
+        flags=["fix_k3"] * (not k3) + ["zero_tangent_dist"] * (not tangential),
+        warnings=found.warnings + _quality_warnings(len(found.objs), std, K),
+    )
+
+
+@dataclass
+class _Detections:
+    """What the board detection found in the images, for the solve."""
+
+    results: list[ImageResult] = field(default_factory=list)
+    objs: list[Any] = field(default_factory=list)  # board points of each usable image
+    pts: list[Any] = field(default_factory=list)  # and where they are in it
+    used_idx: list[int] = field(default_factory=list)  # which results the usable ones are
+    size: tuple[int, int] | None = None
+    size_from: str = ""
+    warnings: list[str] = field(default_factory=list)
+
+
+def _detect_all(paths: Sequence[Path], spec: BoardSpec) -> _Detections:
+    """The board in every image; every image one camera mode (one size)."""
     board = spec.board()
     detector = make_detector(board)
-    results: list[ImageResult] = []
-    objs: list[Any] = []
-    pts: list[Any] = []
-    used_idx: list[int] = []
-    size: tuple[int, int] | None = None
-    size_from = ""
-    warnings: list[str] = []
+    found = _Detections()
     for p in paths:
         img = cv2.imread(str(p), cv2.IMREAD_GRAYSCALE)
         if img is None:
-            results.append(ImageResult(file=str(p), note="not a readable image"))
-            warnings.append(f"{p}: skipped: not a readable image")
+            found.results.append(ImageResult(file=str(p), note="not a readable image"))
+            found.warnings.append(f"{p}: skipped: not a readable image")
             continue
         img_size = (int(img.shape[1]), int(img.shape[0]))
-        if size is None:
-            size, size_from = img_size, str(p)
-        elif img_size != size:
+        if found.size is None:
+            found.size, found.size_from = img_size, str(p)
+        elif img_size != found.size:
             raise CameraCalibrationError(
-                f"{p}: {img_size[0]}x{img_size[1]} pixels, but {size_from} is "
-                f"{size[0]}x{size[1]}: calibrate one camera mode at a time"
+                f"{p}: {img_size[0]}x{img_size[1]} pixels, but {found.size_from} is "
+                f"{found.size[0]}x{found.size[1]}: calibrate one camera mode at a time"
             )
         obj, img_pts, n, note = detect_board(img, spec, board, detector)
         r = ImageResult(file=str(p), corners=n, note=note)
-        results.append(r)
+        found.results.append(r)
         if obj is None:
-            warnings.append(f"{p}: skipped: {note}")
+            found.warnings.append(f"{p}: skipped: {note}")
             continue
         if n < FEW_CORNERS:
             r.note = f"few corners ({n} of {spec.n_corners})"
-            warnings.append(f"{p}: only {n} of the board's {spec.n_corners} corners")
-        objs.append(obj)
-        pts.append(img_pts)
-        used_idx.append(len(results) - 1)
-    if size is None:
+            found.warnings.append(f"{p}: only {n} of the board's {spec.n_corners} corners")
+        found.objs.append(obj)
+        found.pts.append(img_pts)
+        found.used_idx.append(len(found.results) - 1)
+    return found
+
+
+def _require_enough(found: _Detections, paths: Sequence[Path], spec: BoardSpec) -> tuple[int, int]:
+    """The images' size, once enough of them show the board (else a CameraCalibrationError)."""
+    if found.size is None:
         raise CameraCalibrationError(f"none of the {len(paths)} files is a readable image")
-    if len(objs) < MIN_IMAGES:
-        showing = sum(r.corners > 0 for r in results)
+    if len(found.objs) < MIN_IMAGES:
+        showing = sum(r.corners > 0 for r in found.results)
         raise CameraCalibrationError(
-            f"only {len(objs)} of {len(paths)} images show enough of the board "
+            f"only {len(found.objs)} of {len(paths)} images show enough of the board "
             f"(need {MIN_IMAGES}; {showing} show any of it); board {spec.describe()} "
             f"(marker ids {spec.ids.start}..{spec.ids.stop - 1}): is --board right? "
             "a board from another generator usually starts at id 0"
         )
+    return found.size
 
+
+def _solve(
+    found: _Detections, size: tuple[int, int], *, tangential: bool, k3: bool
+) -> tuple[float, F64, F64, dict[str, float]]:
+    """OpenCV's calibration: RMS, K, the distortion and the standard deviations it fitted.
+
+    Each used image's own reprojection error goes into its result.
+    """
     flags = cv2.CALIB_FIX_K3 * (not k3) + cv2.CALIB_ZERO_TANGENT_DIST * (not tangential)
-    names = ["fix_k3"] * (not k3) + ["zero_tangent_dist"] * (not tangential)
     calibrate_ext: Any = cv2.calibrateCameraExtended  # the stubs do not allow None guesses
     rms, K, dist, _, _, std_in, _, per_view = calibrate_ext(
-        objs, pts, size, None, None, flags=int(flags)
+        found.objs, found.pts, size, None, None, flags=int(flags)
     )
     K = np.asarray(K, dtype=np.float64)
     dist = np.asarray(dist, dtype=np.float64).ravel()[:5]
@@ -323,20 +363,31 @@ def calibrate(
         std.pop("p1")
         std.pop("p2")
     errors = np.asarray(per_view, dtype=np.float64).ravel()
-    for i, e in zip(used_idx, errors, strict=True):
-        results[i].rms_px = float(e)
-    median = float(np.median(errors))
-    for i in used_idx:
-        err = results[i].rms_px or 0.0
+    for i, e in zip(found.used_idx, errors, strict=True):
+        found.results[i].rms_px = float(e)
+    return float(rms), K, dist, std
+
+
+def _flag_high_errors(found: _Detections) -> None:
+    """Mark (and warn of) the images whose reprojection error stands out from the median."""
+    median = float(np.median([found.results[i].rms_px or 0.0 for i in found.used_idx]))
+    for i in found.used_idx:
+        r = found.results[i]
+        err = r.rms_px or 0.0
         if err > max(0.5, 3 * median):
-            results[i].note = (results[i].note + "; " if results[i].note else "") + "high error"
-            warnings.append(
-                f"{results[i].file}: reprojection error {err:.2f} px ({median:.2f} px median): "
+            r.note = (r.note + "; " if r.note else "") + "high error"
+            found.warnings.append(
+                f"{r.file}: reprojection error {err:.2f} px ({median:.2f} px median): "
                 "a blurred, bent or moving board?"
             )
-    if len(objs) < FEW_IMAGES:
+
+
+def _quality_warnings(n_used: int, std: dict[str, float], K: F64) -> list[str]:
+    """Warnings about the calibration as a whole: too few images, a poorly fixed K."""
+    warnings: list[str] = []
+    if n_used < FEW_IMAGES:
         warnings.append(
-            f"only {len(objs)} usable images: take {FEW_IMAGES}-30, the board tilted and "
+            f"only {n_used} usable images: take {FEW_IMAGES}-30, the board tilted and "
             "near the image corners as well as the centre"
         )
     if max(std["cx"], std["cy"]) > 3.0 or std["fx"] > 0.005 * K[0, 0]:
@@ -345,18 +396,7 @@ def calibrate(
             f"±{std['cx']:.1f}, ±{std['cy']:.1f} px: add images with the board tilted "
             "(20-40°), closer, and near the image corners"
         )
-    return Calibration(
-        width=size[0],
-        height=size[1],
-        K=K,
-        dist=dist,
-        rms_px=float(rms),
-        board=spec,
-        images=results,
-        std=std,
-        flags=names,
-        warnings=warnings,
-    )
+    return warnings
 
 
 def write_camera(path: Path, cal: Calibration) -> None:
