@@ -39,6 +39,7 @@ from shared.records import ENCODER_CHANNELS, decode_record
 from shared.session import SessionReader
 from shared.trajectory import Trajectory
 from station.dataset import FORMAT, INDEX, TABLES
+from station.odometry.methods import METHODS
 from station.report.collect import ground_truth
 from station.report.tasks import run_methods
 
@@ -184,12 +185,13 @@ def write_session(folder: Path, root: Path, camera: Path | None, methods: list[s
             "ranges": pa.array([r.tolist() for r in raw["ranges"]], pa.list_(pa.float32())),
         }
     )
-    outcomes = run_methods(folder, [n for n in methods if n != "calibrated"], None)
+    outcomes = run_methods(folder, [n for n in methods if METHODS[n].fit is None], None)
     sources = [("groundtruth", gt)]
     sources += [(o.name, o.trajectory) for o in outcomes if o.trajectory is not None]
     skipped = {o.name: o.skipped or "" for o in outcomes if o.trajectory is None}
-    if "calibrated" in methods:
-        skipped["calibrated"] = "needs a fit on a calibration session (station process)"
+    for n in methods:
+        if METHODS[n].fit is not None:
+            skipped[n] = "needs a fit on a calibration session (station process)"
     tables = {
         "records": records,
         "encoders": _stream(raw["enc_t"], raw["enc"], ENCODER_CHANNELS),

@@ -24,6 +24,7 @@ from station.odometry import calibrated as cal
 from station.odometry.errors import Errors, errors
 from station.odometry.methods import METHODS, get_method
 from station.odometry.params import describe_params, format_value, read_params_file
+from station.odometry.registry import fitted_method
 from station.odometry.source import OdometryError, load_source
 from station.odometry.tracks import OdometryWarning
 
@@ -81,8 +82,9 @@ def _calibrate(args: argparse.Namespace, overrides: dict[str, Any], source: str)
             )
     assert truth is not None
     cal.check_overlap(data, truth, truth_name)
-    nominal = get_method("calibrated").params_for(data, overrides, source)
-    c = _warn_through(lambda: cal.fit(data, truth, nominal, truth_name))
+    method, fit = fitted_method()
+    nominal = method.params_for(data, overrides, source)
+    c: cal.Calibration = _warn_through(lambda: fit(data, truth, nominal, truth_name))
     p = c.params
     print(f"calibration: {c.intervals} intervals of {args.calibration_session} vs {truth_name}")
     print(
@@ -116,7 +118,7 @@ def run(args: argparse.Namespace) -> int:
         raise OdometryError(
             "odometry: --calibration-gt and --save-calibration go with --calibration-session"
         )
-    if calibrating and method.name != "calibrated":
+    if calibrating and method.fit is None:
         raise OdometryError("odometry: --calibration-session is for --method calibrated")
     overrides = read_params_file(args.params) if args.params is not None else {}
     source = str(args.params) if args.params is not None else "<params>"

@@ -4,20 +4,18 @@
 :data:`METHODS`; each entry runs as ``method.run(data)`` (the session's
 defaults) or ``method.run(data, method.params_for(data, overrides))`` and
 gives one pose per record, at the record times, starting at the origin.
-``calibrated`` alone needs parameters from a fit first
-(``calibrated.fit(...).params``, or a saved params file): without them it
+``calibrated`` alone needs parameters from a fit first (its entry's
+``fit``; ``fit(...).params``, or a saved params file): without them it
 refuses rather than quietly being ``rotary``. ``icp`` and ``generalized``
 need LiDAR scans (``generalized`` an IMU too) and refuse a source without.
+The table itself and :class:`Method` are ``station.odometry.registry``'s, so
+that a method (SLAM's odometry input) can look another up without importing this.
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable
-from dataclasses import dataclass
-from typing import Any, Generic
-
-from shared.trajectory import Trajectory
 from station.odometry.calibrated import CalibratedParams, calibrated
+from station.odometry.calibrated import fit as fit_calibrated
 from station.odometry.ekf import EkfParams, ekf
 from station.odometry.encoder_gyro import (
     OpticalGyroParams,
@@ -28,38 +26,16 @@ from station.odometry.encoder_gyro import (
 from station.odometry.imu import ImuParams, imu_only
 from station.odometry.kinematics import OpticalParams, RotaryParams, optical, rotary
 from station.odometry.lidar_methods import GeneralizedParams, IcpParams, generalized, icp
-from station.odometry.params import P, make_params
+from station.odometry.registry import METHODS, Method, get_method
 from station.odometry.slam_methods import SlamParams, slam_graph, slam_rbpf
-from station.odometry.source import OdometryError, OdometryInput
-
-
-@dataclass(frozen=True)
-class Method(Generic[P]):
-    name: str
-    description: str
-    params: type[P]
-    fn: Callable[[OdometryInput, P], Trajectory]
-    # methods with the same ``shares`` reuse one costly result (OdometryInput.derived), so
-    # station process runs them in one task; "": nothing shared, a task of its own
-    shares: str = ""
-
-    def params_for(
-        self, data: OdometryInput | None, overrides: dict[str, Any] | None = None, source: str = ""
-    ) -> P:
-        """Defaults, then the session's config, then ``overrides`` (from ``source``)."""
-        return make_params(self.params, data, overrides, source or "<params>")
-
-    def run(self, data: OdometryInput, params: P | None = None) -> Trajectory:
-        return self.fn(data, params if params is not None else self.params_for(data))
-
 
 _OPTICAL_SIGN = (
     "optical counts have no direction: each track's sign is its drive set-point's "
     "(a zero set-point keeps the previous sign), lagged by sign_lag_s, the motors' response time"
 )
 
-METHODS: dict[str, Method[Any]] = {
-    m.name: m
+METHODS.update(
+    (m.name, m)
     for m in (
         Method(
             "rotary",
@@ -105,6 +81,7 @@ METHODS: dict[str, Method[Any]] = {
             "fitted to ground truth (needs a calibration)",
             CalibratedParams,
             calibrated,
+            fit=fit_calibrated,
         ),
         Method(
             "icp",
@@ -137,10 +114,6 @@ METHODS: dict[str, Method[Any]] = {
             slam_rbpf,
         ),
     )
-}
+)
 
-
-def get_method(name: str) -> Method[Any]:
-    if name not in METHODS:
-        raise OdometryError(f"unknown odometry method {name!r} (one of {', '.join(METHODS)})")
-    return METHODS[name]
+__all__ = ["METHODS", "Method", "get_method"]

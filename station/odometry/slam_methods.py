@@ -16,6 +16,7 @@ from typing import TYPE_CHECKING
 
 from shared.trajectory import Trajectory
 from station.odometry.params import MethodParams, param
+from station.odometry.registry import get_method
 from station.odometry.source import OdometryError, OdometryInput
 
 if TYPE_CHECKING:
@@ -41,8 +42,6 @@ def slam_result(data: OdometryInput, method: str, p: SlamParams) -> SlamResult:
     if key not in data.derived:
         odom: Trajectory | None = None
         if p.odometry != "none":
-            from station.odometry.methods import get_method
-
             if p.odometry.startswith("slam-"):
                 raise OdometryError(f"{data.name}: SLAM's odometry cannot be SLAM ({p.odometry})")
             odom = get_method(p.odometry).run(data)

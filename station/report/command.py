@@ -14,6 +14,7 @@ from rich.table import Table
 from shared.errors import InputError
 from shared.session import read_manifest
 from station.odometry.methods import METHODS, get_method
+from station.odometry.registry import needs_fit
 from station.report.collect import summary_row
 from station.report.html import write_report, write_results
 from station.report.schedule import Processing, default_workers, executor
@@ -68,8 +69,8 @@ def cmd_process(args: argparse.Namespace) -> int:
     methods = list(METHODS)
     if args.methods:
         methods = [get_method(m.strip()).name for m in args.methods.split(",") if m.strip()]
-    cal_session = args.calibration_session if "calibrated" in methods else None
-    if cal_session is None and len(sessions) > 1 and "calibrated" in methods:
+    cal_session = args.calibration_session if needs_fit(methods) else None
+    if cal_session is None and len(sessions) > 1 and needs_fit(methods):
         # the first of several is the calibration session (only when it is needed)
         cal_session, sessions = sessions[0], sessions[1:]
     if args.workers < 1:

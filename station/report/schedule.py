@@ -34,6 +34,7 @@ from typing import Any, TypeVar
 from shared.errors import UserError
 from station.odometry import calibrated as calib
 from station.odometry.methods import METHODS
+from station.odometry.registry import needs_fit
 from station.report import tasks
 from station.report.collect import SessionResult, Truth, ground_truth
 
@@ -194,7 +195,7 @@ class Processing:
             for names in self._groups:
                 if shared is not None and bool(METHODS[names[0]].shares) != shared:
                     continue
-                if ("calibrated" in names) == calibrated:
+                if needs_fit(names) == calibrated:
                     what = ", ".join(names)
                     submit(
                         i, what, outcomes(i), tasks.run_methods, self.sessions[i], names,

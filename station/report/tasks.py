@@ -28,6 +28,7 @@ from shared.trajectory import Trajectory, write_tum
 from station.evaluation import EvaluationError
 from station.odometry import calibrated as calib
 from station.odometry.methods import METHODS
+from station.odometry.registry import fitted_method
 from station.odometry.source import OdometryError, OdometryInput, load_session
 from station.odometry.tracks import OdometryWarning
 from station.report.collect import MethodResult, SessionResult, Truth, evaluate_both, params_dict
@@ -94,7 +95,7 @@ def run_methods(
         for name in names:
             out = Outcome(name)
             try:
-                if name == "calibrated":
+                if METHODS[name].fit is not None:
                     if calibration is None:
                         out.skipped = "no calibration session (give two or more sessions)"
                         outcomes.append(out)
@@ -133,8 +134,11 @@ def run_model(folder: Path, model: Path) -> Outcome:
 def fit_calibration(folder: Path, truth: Trajectory, truth_source: str) -> calib.Calibration:
     """The calibrated kinematics fitted on ``folder`` against its ground truth."""
     data = session_input(folder)
-    nominal = METHODS["calibrated"].params_for(data)
-    return calib.fit(data, truth, nominal, f"{folder} ({truth_source})")
+    method, fit = fitted_method()
+    fitted: calib.Calibration = fit(
+        data, truth, method.params_for(data), f"{folder} ({truth_source})"
+    )
+    return fitted
 
 
 def draw_maps(
