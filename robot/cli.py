@@ -12,6 +12,7 @@ from typing import Any
 
 from robot.config import Config, ConfigError, load_config
 from robot.drive_source import DRIVE_CHOICES
+from shared import __version__
 from shared.errors import exit_code_for
 from shared.keys import KeyFileError
 
@@ -236,6 +237,7 @@ def cmd_check(args: argparse.Namespace) -> int:
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="robotd", description="odomlab robot daemon")
     p.add_argument("-v", "--verbose", action="store_true")
+    p.add_argument("--version", action="version", version=f"robotd (odomlab) {__version__}")
     sub = p.add_subparsers(dest="command", required=True)
 
     run = sub.add_parser("run", help="run the daemon")

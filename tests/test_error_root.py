@@ -171,3 +171,9 @@ def test_every_project_error_has_one_branch_and_names_are_unique() -> None:
                 assert len(branches) == 1, f"{mod.__name__}.{name}: {branches}"
                 where = f"{mod.__name__}.{name}"
                 assert seen.setdefault(name, where) == where, f"{name}: {seen[name]} and {where}"
+
+
+@pytest.mark.parametrize("cli", ["station.cli", "robot.cli"])
+def test_the_version_the_bug_line_asks_for_is_there(cli: str) -> None:
+    r = _run(_runner(cli, ""), "--version")
+    assert r.returncode == 0 and "(odomlab) " in r.stdout, r.stderr
