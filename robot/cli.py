@@ -12,10 +12,9 @@ from typing import Any
 
 from robot.config import Config, ConfigError, load_config
 from robot.drive_source import DRIVE_CHOICES
-from robot.recorder import SessionError
-from shared.drive_patterns import ScriptError
+from shared import __version__
+from shared.errors import exit_code_for
 from shared.keys import KeyFileError
-from shared.survey import SurveyError
 
 DEFAULT_CONFIG = Path("/etc/robotd/robotd.toml")
 
@@ -238,6 +237,7 @@ def cmd_check(args: argparse.Namespace) -> int:
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="robotd", description="odomlab robot daemon")
     p.add_argument("-v", "--verbose", action="store_true")
+    p.add_argument("--version", action="version", version=f"robotd (odomlab) {__version__}")
     sub = p.add_subparsers(dest="command", required=True)
 
     run = sub.add_parser("run", help="run the daemon")
@@ -314,11 +314,10 @@ def main(argv: list[str] | None = None) -> int:
     )
     try:
         return int(args.func(args))
-    except (ConfigError, SurveyError, ScriptError, SessionError, KeyFileError) as e:
-        print(f"robotd: {e}", file=sys.stderr)
-        return 2
     except KeyboardInterrupt:
         return 130
+    except Exception as e:  # a user error is one line and 2; anything else a bug (a traceback)
+        return exit_code_for("robotd", e)
 
 
 if __name__ == "__main__":

@@ -29,6 +29,7 @@ from robot.config import ImuConfig
 from robot.devices.base import CheckHints, Health, ImuBatch
 from robot.devices.i2c import BusFactory, I2cBus, describe_error, open_bus
 from robot.devices.runtime import DeviceRuntime
+from shared.errors import DeviceError
 
 if TYPE_CHECKING:
     from robot.devices.backends import BuildContext
@@ -49,7 +50,7 @@ ACCEL_FS = {2: 0, 4: 1, 8: 2, 16: 3}
 DLPF = {260: 0, 184: 1, 94: 2, 44: 3, 21: 4, 10: 5, 5: 6}
 
 
-class ImuError(RuntimeError):
+class ImuError(DeviceError, RuntimeError):
     pass
 
 

@@ -45,6 +45,7 @@ import numpy as np
 
 from robot.devices.base import CheckHints, Frame
 from robot.devices.runtime import DeviceRuntime
+from shared.errors import DeviceError
 
 if TYPE_CHECKING:
     from robot.config import CameraConfig
@@ -89,7 +90,7 @@ class _Source:
     refused: list[str] = field(default_factory=list)
 
 
-class CameraOpenError(Exception):
+class CameraOpenError(DeviceError):
     pass
 
 

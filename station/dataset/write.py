@@ -33,10 +33,12 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from shared.atomic import write_atomic
+from shared.errors import InputError
 from shared.records import ENCODER_CHANNELS
 from shared.session import SessionReader, open_session, standard_counts
 from shared.trajectory import Trajectory
 from station.dataset import FORMAT, INDEX, TABLES
+from station.odometry.methods import METHODS
 from station.report.collect import ground_truth
 from station.report.tasks import run_methods
 
@@ -107,7 +109,7 @@ def _records(reader: SessionReader) -> tuple[dict[str, Any], dict[str, list[Any]
             raw["angles"].append(angles)
             raw["ranges"].append(ranges)
     if not cols["seq"]:
-        raise ValueError(f"{reader.folder}: the session has no records")
+        raise InputError(f"{reader.folder}: the session has no records")
     for ch, column in zip(ENCODER_CHANNELS, standard_counts(counts, channels).T, strict=True):
         cols[ch] = column.tolist()
     return cols, raw
@@ -180,12 +182,13 @@ def write_session(folder: Path, root: Path, camera: Path | None, methods: list[s
             "ranges": pa.array([r.tolist() for r in raw["ranges"]], pa.list_(pa.float32())),
         }
     )
-    outcomes = run_methods(folder, [n for n in methods if n != "calibrated"], None)
+    outcomes = run_methods(folder, [n for n in methods if METHODS[n].fit is None], None)
     sources = [("groundtruth", gt)]
     sources += [(o.name, o.trajectory) for o in outcomes if o.trajectory is not None]
     skipped = {o.name: o.skipped or "" for o in outcomes if o.trajectory is None}
-    if "calibrated" in methods:
-        skipped["calibrated"] = "needs a fit on a calibration session (station process)"
+    for n in methods:
+        if METHODS[n].fit is not None:
+            skipped[n] = "needs a fit on a calibration session (station process)"
     tables = {
         "records": records,
         "encoders": _stream(raw["enc_t"], raw["enc"], ENCODER_CHANNELS),

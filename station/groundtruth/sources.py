@@ -19,6 +19,7 @@ import cv2
 import numpy as np
 import numpy.typing as npt
 
+from shared.errors import UserError
 from shared.session import SessionReader, open_session
 from shared.survey import Survey, parse_survey
 
@@ -26,7 +27,7 @@ U8 = npt.NDArray[np.uint8]
 IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff")
 
 
-class SourceError(ValueError):
+class SourceError(UserError, ValueError):
     pass
 
 

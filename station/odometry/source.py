@@ -35,6 +35,7 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
+from shared.errors import MissingFileError, UserError
 from shared.session import open_session
 from shared.trajectory import Trajectory
 from station.lidar.scans import Scan2D, session_scans
@@ -44,7 +45,7 @@ IntArray = npt.NDArray[np.int64]
 Pose = tuple[float, float, float]
 
 
-class OdometryError(ValueError):
+class OdometryError(UserError, ValueError):
     """A source or a parameter the methods cannot work with (one line for the user)."""
 
 
@@ -233,7 +234,7 @@ def load_source(path: Path) -> OdometryInput:
     """The one place that turns a SOURCE argument into streams: a session folder or a log."""
     path = Path(path)
     if not path.exists():
-        raise FileNotFoundError(f"{path}: no such session folder or log file")
+        raise MissingFileError(f"{path}: no such session folder or log file")
     if path.is_dir():
         return load_session(path)
     return load_carmen(path)

@@ -11,8 +11,10 @@ from rich.console import Console
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 from rich.table import Table
 
+from shared.errors import InputError
 from shared.session import open_session, read_manifest
 from station.odometry.methods import METHODS, get_method
+from station.odometry.registry import needs_fit
 from station.report.collect import summary_row
 from station.report.html import write_report, write_results
 from station.report.schedule import Processing, default_workers, executor
@@ -71,12 +73,12 @@ def cmd_process(args: argparse.Namespace) -> int:
     methods = list(METHODS)
     if args.methods:
         methods = [get_method(m.strip()).name for m in args.methods.split(",") if m.strip()]
-    cal_session = args.calibration_session if "calibrated" in methods else None
-    if cal_session is None and len(sessions) > 1 and "calibrated" in methods:
+    cal_session = args.calibration_session if needs_fit(methods) else None
+    if cal_session is None and len(sessions) > 1 and needs_fit(methods):
         # the first of several is the calibration session (only when it is needed)
         cal_session, sessions = sessions[0], sessions[1:]
     if args.workers < 1:
-        raise ValueError(f"--workers must be >= 1, got {args.workers}")
+        raise InputError(f"--workers must be >= 1, got {args.workers}")
     out: Path = args.out
     out.mkdir(parents=True, exist_ok=True)
     job = Processing(sessions, cal_session, args.camera, list(args.model), methods, out)
