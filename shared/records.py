@@ -22,6 +22,8 @@ import msgspec
 import numpy as np
 import numpy.typing as npt
 
+from shared.errors import UserError
+
 #: Encoder channels, in the order of every counts vector.
 ENCODER_CHANNELS: tuple[str, ...] = ("rotary_left", "rotary_right", "optical_left", "optical_right")
 
@@ -161,7 +163,7 @@ def decode_record(body: bytes | memoryview) -> Record:
 FIELDS: tuple[str, ...] = Record.__struct_fields__
 
 
-class FieldError(ValueError):
+class FieldError(UserError, ValueError):
     """A field asked for that records do not have."""
 
 

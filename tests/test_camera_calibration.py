@@ -296,7 +296,7 @@ def test_a_board_at_the_edge_of_a_strong_lens_does_not_leave_a_false_minimum() -
     no distortion, in a false minimum (0.6 px, the principal point 100 px off); the
     corners are the board's projected through the true lens with 0.05 px of noise."""
     from robot.devices.sim.random_scene import draw_scene, path
-    from station.camera_calibration import _solve
+    from station.camera_calibration import _calibrate_opencv
 
     rng = np.random.default_rng(11)
     for _ in range(9):  # bench/groundtruth.py --seed 11, camera 8
@@ -317,6 +317,6 @@ def test_a_board_at_the_edge_of_a_strong_lens_does_not_leave_a_false_minimum() -
     flags = cv2.CALIB_FIX_K3
     plain = cv2.calibrateCameraExtended(objs, pts, (1920, 1080), None, None, flags=flags)  # type: ignore[call-overload]
     assert plain[0] > 0.3 and abs(plain[1][0, 2] - cam.K[0, 2]) > 30  # the trap is there
-    rms, K, _dist, _std, per_view = _solve(objs, pts, (1920, 1080), flags)
+    rms, K, _dist, _std, per_view = _calibrate_opencv(objs, pts, (1920, 1080), flags)
     assert rms < 0.1 and float(np.max(per_view)) < 0.2
     assert abs(K[0, 2] - cam.K[0, 2]) < 5 and abs(K[0, 0] / cam.K[0, 0] - 1) < 0.005
