@@ -49,6 +49,7 @@ sys.path.insert(0, str(BENCH.parent))
 
 from link import ENV, TICK, Robot, pct  # noqa: E402
 
+from shared.defaults import COMMAND_PERIOD_S  # noqa: E402
 from station.console.headless import launch  # noqa: E402
 
 out = Console()
@@ -140,7 +141,7 @@ def phase(robot: Robot, seconds: float, console_pid: int | None, page: Any) -> P
         bcpu0 = browser_cpu_s()
         counters0 = page_counters(page) if page is not None else (0, 0)
         one_way: list[float] = []
-        period = 1.0 / 20.0
+        period = COMMAND_PERIOD_S
         next_t = t0
         k = 0
         while time.monotonic() - t0 < seconds:

@@ -60,6 +60,7 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 from shared.archive import archive_layout  # noqa: E402
+from shared.defaults import COMMAND_PERIOD_S  # noqa: E402
 from shared.session import read_manifest  # noqa: E402
 from station.client import RobotClient, RobotTimeout  # noqa: E402
 from station.config import load_station_config  # noqa: E402
@@ -379,7 +380,7 @@ def drive_child(config: Path) -> None:
         while True:
             c.call("drive", linear=0.2, angular=0.0)
             print("drove", flush=True)
-            time.sleep(0.05)
+            time.sleep(COMMAND_PERIOD_S)
 
 
 def deadman(robot: Robot, repeats: int) -> tuple[list[float], list[float]]:
@@ -394,7 +395,7 @@ def deadman(robot: Robot, repeats: int) -> tuple[list[float], list[float]]:
             assert child.stdout is not None
             for _line in range(10):  # half a second of driving, confirmed command by command
                 child.stdout.readline()
-            time.sleep(random.uniform(0.0, 0.05))  # a random phase between two commands
+            time.sleep(random.uniform(0.0, COMMAND_PERIOD_S))  # a random phase between two commands
             t_kill = time.monotonic_ns()
             child.send_signal(signal.SIGKILL)
             while True:

@@ -15,6 +15,7 @@ from typing import Annotated, Any, Literal
 
 import msgspec
 
+from shared.defaults import CONTROL_PORT, KEY_PORT, TELEMETRY_PORT
 from shared.textfile import read_user_text
 
 Pos = Annotated[float, msgspec.Meta(gt=0)]
@@ -185,14 +186,16 @@ class ServerConfig(_Strict):
     """The control link (ZeroMQ): requests on a ROUTER, telemetry on a PUB."""
 
     bind: str = "127.0.0.1"  # a robot on Wi-Fi sets its address or 0.0.0.0
-    control_port: Port = 7711
-    telemetry_port: Port = 7712
+    control_port: Port = CONTROL_PORT
+    telemetry_port: Port = TELEMETRY_PORT
     telemetry_hz: Annotated[float, msgspec.Meta(ge=5, le=50)] = 10.0
     keys_dir: str = ""  # the robot's key pair; empty: <state_dir>/keys
     authorized_keys_dir: str = ""  # station public keys; empty: <state_dir>/authorized_keys
     heartbeat_s: Annotated[float, msgspec.Meta(gt=0, le=60)] = 1.0
     max_peers: Annotated[int, msgspec.Meta(ge=1, le=10_000)] = 64  # connections per socket
-    key_port: Annotated[int, msgspec.Meta(ge=0, le=65535)] = 7713  # public key for pinning; 0: off
+    key_port: Annotated[int, msgspec.Meta(ge=0, le=65535)] = (
+        KEY_PORT  # public key for pinning; 0: off
+    )
 
 
 class Config(_Strict):

@@ -21,14 +21,16 @@ from typing import Annotated, Any
 
 import msgspec
 
+from shared.defaults import CONTROL_PORT, KEY_PORT, TELEMETRY_PORT
+
 DEFAULT_DIR = Path("~/.config/odomlab")
 
 
 class StationConfig(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
     robot: str = "127.0.0.1"
-    control_port: Annotated[int, msgspec.Meta(ge=1, le=65535)] = 7711
-    telemetry_port: Annotated[int, msgspec.Meta(ge=1, le=65535)] = 7712
-    key_port: Annotated[int, msgspec.Meta(ge=1, le=65535)] = 7713  # robotd's key for pinning
+    control_port: Annotated[int, msgspec.Meta(ge=1, le=65535)] = CONTROL_PORT
+    telemetry_port: Annotated[int, msgspec.Meta(ge=1, le=65535)] = TELEMETRY_PORT
+    key_port: Annotated[int, msgspec.Meta(ge=1, le=65535)] = KEY_PORT  # robotd's key for pinning
     robot_key: str = str(DEFAULT_DIR / "robot.key")
     keys_dir: str = str(DEFAULT_DIR)
     data_dir: str = "~/odomlab-data"

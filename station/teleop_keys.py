@@ -40,8 +40,10 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Literal
 
+from shared.defaults import COMMAND_HZ
+
 #: Drive commands go out at this rate while a motion key is held.
-SEND_HZ = 20.0
+SEND_HZ = COMMAND_HZ
 
 #: How long a motion key counts as held with no repeat of it, in two stages.
 #: Before its first auto-repeat, the terminal waits its *initial repeat delay*
