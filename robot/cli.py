@@ -113,7 +113,7 @@ def cmd_run(args: argparse.Namespace) -> int:
             from robot.key_server import KeyServer
             from robot.server import robot_keys
 
-            public, _secret = robot_keys(daemon)
+            public, _secret = robot_keys(cfg)
             extra.append(KeyServer(public, srv.bind, srv.key_port, srv.max_peers).serve)
     return asyncio.run(
         daemon.run(record_label=args.record, duration_s=args.duration, drive=drive, extra=extra)

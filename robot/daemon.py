@@ -4,10 +4,13 @@ Tasks:
 - the arbiter loop: updates the drive at its rate and exactly on the deadman;
 - the session loop (while recording): ticks on absolute deadlines
   t0 + k / rate (no drift), one record per tick, late ticks recorded as late;
-- the autopilot (``--drive``): sends commands at 20 Hz, as the station does;
+- the autopilot (``--drive``): sends commands at ``COMMAND_HZ``, as the station does;
 - the systemd watchdog.
 Blocking work (rendering or grabbing a frame, writing and syncing the log)
 runs in worker threads so that the loop keeps its deadlines.
+
+The server and telemetry see the daemon through ``robot.facade.DaemonControl``
+(a snapshot and commands), which ``Daemon`` implements.
 """
 
 from __future__ import annotations
@@ -25,15 +28,15 @@ from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 
-from robot.arbiter import DriveArbiter
 from robot.clock import MonotonicClock
-from robot.config import Config, config_to_dict
+from robot.config import Config
 from robot.devices.base import Frame
 from robot.drive_source import DriveSource
+from robot.facade import DaemonSnapshot, DriveSnapshot, SensorSnapshot, SessionSnapshot
 from robot.live_pose import LivePose
+from robot.pipeline import build_pipeline
 from robot.preview import Preview, PreviewSource
 from robot.recorder import (
-    RecorderLimits,
     SessionError,
     SessionRecorder,
     new_session_id,
@@ -43,11 +46,12 @@ from robot.rig import Rig
 from robot.sampler import Sampler
 from robot.sdnotify import Notifier
 from shared.atomic import write_atomic
+from shared.defaults import COMMAND_PERIOD_S
+from shared.records import LidarScan
 from shared.session import write_manifest
 
 log = logging.getLogger("robotd")
 
-COMMAND_PERIOD_S = 0.05
 #: How long a tick may wait for the encoder and IMU samples just after the frame.
 STREAM_WAIT_S = 0.02
 #: Ticks fall this long after the camera delivers a frame (see ``_first_tick``).
@@ -87,12 +91,11 @@ class Daemon:
         self.sessions_dir = Path(cfg.state_dir) / "sessions"
         self.sessions_dir.mkdir(parents=True, exist_ok=True)
         self.sessions_dir.chmod(0o750 if cfg.session.group_readable else 0o700)
-        self.arbiter = DriveArbiter(
-            cfg.drive,
-            rig.motors,
-            self.clock.now_ns(),
-            max_track_speed=cfg.devices.motors.max_track_speed,
-        )
+        # One sampler for the daemon's life: while idle the monitor drains it,
+        # so sensor rates and health are known before a session starts.
+        self.pipeline = build_pipeline(cfg, rig, self.clock.now_ns())
+        self.arbiter = self.pipeline.arbiter
+        self.sampler = self.pipeline.sampler
         self._estop_file = Path(cfg.state_dir) / ESTOP_FILE
         if self._estop_file.exists():
             self.arbiter.estop(self.clock.now_ns())
@@ -112,15 +115,6 @@ class Daemon:
         self.stats = SessionStats()
         self.last_error = ""
         self.durability_error = ""  # while set, records are written but not yet made durable
-        # One sampler for the daemon's life: while idle the monitor drains it,
-        # so sensor rates and health are known before a session starts.
-        self.sampler = Sampler(
-            encoders=rig.encoders,
-            imu=rig.imu,
-            camera=rig.camera,
-            lidar=rig.lidar,
-            drive_state=self.arbiter.state,
-        )
         self.rates: dict[str, float] = {}
         self._camera_seq: tuple[int, int] | None = None  # (time, newest frame seq)
         self.last_command_ns: int | None = None
@@ -173,22 +167,9 @@ class Daemon:
         return recorder.manifest.id
 
     def _create_recorder(self, folder: Path, label: str) -> SessionRecorder:
-        cfg = self.cfg
-        return SessionRecorder.create(
-            folder,
-            label=label,
-            start_ns=self.clock.now_ns(),
-            rate_hz=cfg.session.rate_hz,
-            limits=RecorderLimits(
-                durable_interval_ns=round(cfg.session.durable_interval_s * 1e9),
-                min_free_mb=cfg.session.min_free_mb,
-                stop_free_mb=cfg.session.stop_free_mb,
-            ),
-            config=config_to_dict(cfg),
-            survey=self.rig.survey.raw,
-            simulated=self.rig.world is not None,
-            truth=self.rig.truth if self.rig.world is not None else None,
-            auto_sync=False,
+        # the daemon syncs on its own thread and schedule (``_sync_loop``)
+        return self.pipeline.new_recorder(
+            folder, label=label, start_ns=self.clock.now_ns(), auto_sync=False
         )
 
     async def stop_session(self, reason: str = "requested") -> str | None:
@@ -363,7 +344,7 @@ class Daemon:
 
     # -- drive ------------------------------------------------------------------------
 
-    def latch_estop(self) -> None:
+    def latch_estop(self) -> DriveSnapshot:
         """The operator's e-stop: latched now and across restarts until ``release_estop``."""
         self.arbiter.estop(self.clock.now_ns())
         stamp = time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())
@@ -371,15 +352,61 @@ class Daemon:
             write_atomic(self._estop_file, f"latched by the station at {stamp}\n".encode())
         except OSError as e:  # latched all the same; only a restart would forget it
             log.error("e-stop latched, but not kept across a restart: %s: %s", self._estop_file, e)
+        log.warning("e-stop latched by the station")
+        return self.drive_snapshot()
 
-    def release_estop(self) -> None:
+    def release_estop(self) -> DriveSnapshot:
         self._estop_file.unlink(missing_ok=True)
         self.arbiter.release(self.clock.now_ns())
+        log.info("e-stop released")
+        return self.drive_snapshot()
 
-    def drive(self, linear: float, angular: float) -> None:
+    def drive(self, linear: float, angular: float) -> DriveSnapshot:
         now = self.clock.now_ns()
-        self.arbiter.command(linear, angular, now)  # raises EStopped
+        self.arbiter.command(linear, angular, now)  # raises EStopped, DeadmanStopped
         self.last_command_ns = now
+        return self.drive_snapshot()
+
+    def stop_drive(self) -> DriveSnapshot:
+        self.arbiter.stop(self.clock.now_ns())
+        return self.drive_snapshot()
+
+    # -- the facade's views (robot.facade) ------------------------------------------------
+
+    def drive_snapshot(self) -> DriveSnapshot:
+        return DriveSnapshot(self.arbiter.state(), self.clock.now_ns(), self.last_command_ns)
+
+    def recording_id(self) -> str | None:
+        rec = self.recorder
+        return rec.manifest.id if rec is not None and self.recording else None
+
+    def latest_scan(self) -> LidarScan | None:
+        return self.sampler.latest_scan
+
+    def _session_snapshot(self) -> SessionSnapshot | None:
+        rec = self.recorder
+        if rec is None or not self.recording:
+            return None
+        m = rec.manifest
+        return SessionSnapshot(m.id, m.label, m.start_ns, self.stats.records, self.stats.late_ticks)
+
+    def snapshot(self) -> DaemonSnapshot:
+        sensors = {
+            dev.name: SensorSnapshot(str(dev.health()), self.rates.get(dev.name, 0.0))
+            for dev in self.sampler.devices
+        }
+        lp = self.live_pose
+        return DaemonSnapshot(
+            t_ns=self.clock.now_ns(),
+            drive=self.drive_snapshot(),
+            session=self._session_snapshot(),
+            last_error=self.last_error,
+            durability_error=self.durability_error,
+            sensors=sensors,
+            disk_free_mb=shutil.disk_usage(self.sessions_dir).free / 1e6,
+            pose=lp.latest if lp is not None else None,
+            pose_warnings=tuple(lp.warnings()) if lp is not None else (),
+        )
 
     # -- monitoring -----------------------------------------------------------------------
 

@@ -27,7 +27,7 @@ from collections import deque
 from collections.abc import Awaitable, Callable
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import msgspec
 import zmq
@@ -37,7 +37,8 @@ from zmq.auth.asyncio import AsyncioAuthenticator
 from robot import session_store
 from robot.arbiter import DeadmanStopped, EStopped
 from robot.authorized_keys import AuthorizedKeys
-from robot.config import config_to_dict
+from robot.config import Config, config_to_dict
+from robot.facade import DaemonControl
 from robot.peer_limit import PeerLimit
 from robot.recorder import DiskFull, SessionError
 from robot.telemetry import build_telemetry, drive_telemetry
@@ -60,9 +61,6 @@ from shared.protocol import (
 )
 from shared.session import SessionIdError, read_manifest
 
-if TYPE_CHECKING:
-    from robot.daemon import Daemon
-
 log = logging.getLogger("robotd.server")
 
 #: Ops answered at once on the event loop (drive commands must never queue
@@ -76,17 +74,17 @@ MAX_FAILURES = 5
 FAILURE_WINDOW_S = 60.0
 
 
-def robot_keys(daemon: Daemon) -> tuple[bytes, bytes]:
+def robot_keys(cfg: Config) -> tuple[bytes, bytes]:
     """The robot's key pair, created on first start (as sshd makes its host keys)."""
-    secret = daemon.cfg.keys_dir / "robot.key_secret"
+    secret = cfg.keys_dir / "robot.key_secret"
     if not secret.exists():
-        init_keys(daemon.cfg.keys_dir, "robot")
-        log.warning("created the robot's key pair in %s", daemon.cfg.keys_dir)
+        init_keys(cfg.keys_dir, "robot")
+        log.warning("created the robot's key pair in %s", cfg.keys_dir)
     return load_secret(secret)
 
 
 class ControlServer:
-    def __init__(self, daemon: Daemon, *, insecure: bool = False) -> None:
+    def __init__(self, daemon: DaemonControl, *, insecure: bool = False) -> None:
         self.daemon = daemon
         self.insecure = insecure
         self.ctx = zmq.asyncio.Context()
@@ -128,7 +126,7 @@ class ControlServer:
         router = self.ctx.socket(zmq.ROUTER)
         pub = self.ctx.socket(zmq.PUB)
         if not self.insecure:
-            public, secret = robot_keys(self.daemon)
+            public, secret = robot_keys(self.daemon.cfg)
             self._secure(router, public, secret)
             self._secure(pub, public, secret)
         ivl = round(srv.heartbeat_s * 1000)
@@ -245,7 +243,7 @@ class ControlServer:
         next_t = loop.time()
         while True:
             self._telemetry_seq += 1
-            msg = encode(build_telemetry(self.daemon, self._telemetry_seq))
+            msg = encode(build_telemetry(self.daemon.snapshot(), self._telemetry_seq))
             await pub.send_multipart([TELEMETRY_TOPIC, msg])
             next_t += period
             await asyncio.sleep(max(0.0, next_t - loop.time()))
@@ -315,25 +313,19 @@ class ControlServer:
     # -- handlers: each translates one op into daemon calls ------------------------------
 
     async def _status(self, _args: Any) -> Any:
-        return msgspec.to_builtins(build_telemetry(self.daemon, self._telemetry_seq))
+        return msgspec.to_builtins(build_telemetry(self.daemon.snapshot(), self._telemetry_seq))
 
     async def _drive(self, args: Any) -> Any:
-        self.daemon.drive(args.linear, args.angular)
-        return drive_telemetry(self.daemon)
+        return drive_telemetry(self.daemon.drive(args.linear, args.angular))
 
     async def _stop(self, _args: Any) -> Any:
-        self.daemon.arbiter.stop(self.daemon.clock.now_ns())
-        return drive_telemetry(self.daemon)
+        return drive_telemetry(self.daemon.stop_drive())
 
     async def _estop(self, _args: Any) -> Any:
-        self.daemon.latch_estop()
-        log.warning("e-stop latched by the station")
-        return drive_telemetry(self.daemon)
+        return drive_telemetry(self.daemon.latch_estop())
 
     async def _release(self, _args: Any) -> Any:
-        self.daemon.release_estop()
-        log.info("e-stop released")
-        return drive_telemetry(self.daemon)
+        return drive_telemetry(self.daemon.release_estop())
 
     async def _session_start(self, args: Any) -> Any:
         sid = self.daemon.start_session(args.label)
@@ -353,7 +345,7 @@ class ControlServer:
         return msgspec.to_builtins(read_manifest(folder))
 
     async def _session_delete(self, args: Any) -> Any:
-        session_store.delete_session(self.daemon.sessions_dir, args.id, self._recording_id())
+        session_store.delete_session(self.daemon.sessions_dir, args.id, self.daemon.recording_id())
         self._layouts.pop(args.id, None)
         return {"deleted": args.id}
 
@@ -368,18 +360,14 @@ class ControlServer:
         return Preview(pic.jpeg, pic.t_ns, pic.seq, pic.width, pic.height)
 
     async def _scan(self, _args: Any) -> Any:
-        scan = self.daemon.sampler.latest_scan
+        scan = self.daemon.latest_scan()
         if scan is None:
             raise ProtocolError(ErrorCode.NO_SCAN, "no LiDAR revolution yet")
         return scan
 
-    def _recording_id(self) -> str | None:
-        rec = self.daemon.recorder
-        return rec.manifest.id if rec is not None and self.daemon.recording else None
-
     def _servable(self, session_id: str) -> Path:
         folder = session_store.session_folder(self.daemon.sessions_dir, session_id)
-        if session_id == self._recording_id():
+        if session_id == self.daemon.recording_id():
             raise ProtocolError(ErrorCode.CONFLICT, f"session {session_id} is still recording")
         return folder
 

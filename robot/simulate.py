@@ -1,7 +1,7 @@
 """Offline simulation: a whole session on a virtual clock, as fast as the machine allows.
 
 It runs the same rig, arbiter, sampler and recorder as the daemon; only the
-clock differs. Drive commands are sent at 20 Hz, as the station sends them.
+clock differs. Drive commands are sent at ``COMMAND_HZ``, as the station sends them.
 """
 
 from __future__ import annotations
@@ -10,16 +10,15 @@ from pathlib import Path
 
 from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
 
-from robot.arbiter import DriveArbiter
 from robot.clock import VirtualClock
-from robot.config import Config, config_to_dict
+from robot.config import Config
 from robot.drive_source import make_drive_source
-from robot.recorder import DiskFull, RecorderLimits, SessionRecorder
+from robot.pipeline import build_pipeline
+from robot.recorder import DiskFull
 from robot.rig import build_rig
-from robot.sampler import Sampler
+from shared.defaults import COMMAND_PERIOD_NS
 from shared.session import Manifest
 
-COMMAND_PERIOD_NS = 50_000_000
 START_NS = 1_000_000_000
 
 
@@ -37,35 +36,11 @@ def simulate(
     clock = VirtualClock(START_NS)
     rig = build_rig(cfg, clock, camera=camera)
     drive = make_drive_source(cfg, rig, START_NS, pattern=pattern, script=script)
-    arbiter = DriveArbiter(
-        cfg.drive, rig.motors, START_NS, max_track_speed=cfg.devices.motors.max_track_speed
-    )
-    sampler = Sampler(
-        encoders=rig.encoders,
-        imu=rig.imu,
-        camera=rig.camera,
-        lidar=rig.lidar,
-        drive_state=arbiter.state,
-    )
+    pipe = build_pipeline(cfg, rig, START_NS)
+    arbiter, sampler = pipe.arbiter, pipe.sampler
     rate = cfg.session.rate_hz
     period_ns = round(1e9 / rate)
-    limits = RecorderLimits(
-        durable_interval_ns=round(cfg.session.durable_interval_s * 1e9),
-        min_free_mb=cfg.session.min_free_mb,
-        stop_free_mb=cfg.session.stop_free_mb,
-    )
-    cfg_dict = config_to_dict(cfg)
-    recorder = SessionRecorder.create(
-        out,
-        label=label,
-        start_ns=START_NS,
-        rate_hz=rate,
-        limits=limits,
-        config=cfg_dict,
-        survey=rig.survey.raw,
-        simulated=True,
-        truth=rig.truth,
-    )
+    recorder = pipe.new_recorder(out, label=label, start_ns=START_NS)
     n = round(duration_s * rate)
     next_cmd = START_NS
     bar = Progress(
@@ -80,7 +55,7 @@ def simulate(
             task = bar.add_task("sim", total=n)
             for k in range(n):
                 tick = START_NS + (k + 1) * period_ns  # the first frame needs one period
-                # the control loop between ticks: commands at 20 Hz, arbiter at its own rate
+                # the control loop between ticks: commands at COMMAND_HZ, arbiter at its own rate
                 while True:
                     t = min(next_cmd, arbiter.next_deadline(clock.now_ns()))
                     if t > tick:
