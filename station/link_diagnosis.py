@@ -9,12 +9,18 @@ all look like the same timeout. The socket's monitor events tell them apart:
 - no route / timeout: connects neither succeed nor get refused;
 - connected, handshake refused by the robot (our key is not authorized);
 - connected, handshake failed: the robot's key is not the one we pinned
-  (or the peer is not robotd / speaks plaintext).
+  (or the peer is not robotd / speaks plaintext);
+- up, then dropped while a reply was due, and ZeroMQ does not even try to
+  reconnect: it gives a connection up for good only on a protocol error, which
+  from a peer holding the pinned key means a message above this socket's
+  ZMQ_MAXMSGSIZE (a robot that closes or dies is reconnected to at once, and
+  the monitor says so in the same instant).
 """
 
 from __future__ import annotations
 
 import socket
+import time
 from typing import Any
 
 import zmq
@@ -30,6 +36,9 @@ FIX_HANDSHAKE = (
     "here (robot_key), or robotd runs --insecure; re-pin it with `station keys pin HOST`"
 )
 FIX_REFUSED = "connection refused: robotd is not running there, or the port is wrong"
+#: A drop with no reconnect attempt this long after it was a protocol error (libzmq
+#: schedules the reconnect, and reports it, as it reports the drop).
+GIVEN_UP_AFTER_S = 0.5
 FIX_TIMEOUT = (
     "no route or no answer to the connection (timed out): wrong address, or the robot is "
     "off the network"
@@ -62,6 +71,8 @@ class LinkWatch:
         self.auth_refused = False
         self.handshake_failed = False
         self.retries = 0
+        self.drops = 0  # established links that went down
+        self._dropped_at: float | None = None  # when the last one did, while no reconnect follows
 
     def _drain(self) -> None:
         while self.monitor.poll(0):
@@ -79,9 +90,14 @@ class LinkWatch:
             elif e == zmq.EVENT_DISCONNECTED:
                 if self.connected and not self.handshake_ok:
                     self.handshake_failed = True  # the robot hung up during the handshake
+                if self.handshake_ok:
+                    self.drops += 1
+                    self._dropped_at = time.monotonic()
                 self.connected = self.handshake_ok = False  # down: what follows says why
             elif e == zmq.EVENT_CONNECT_RETRIED:
                 self.retries += 1
+            if e in (zmq.EVENT_CONNECT_RETRIED, zmq.EVENT_CONNECT_DELAYED, zmq.EVENT_CONNECTED):
+                self._dropped_at = None  # ZeroMQ is reconnecting: not given up
 
     def _probe(self) -> str | None:
         """One plain TCP connect: refused or timed out (None if it connects)."""
@@ -107,6 +123,22 @@ class LinkWatch:
         if not self.connected and (self.retries or final):
             return self._probe() or (FIX_TIMEOUT if final else None)
         return None
+
+    def mark(self) -> int:
+        """A mark to give ``dropped_since`` (take it just before sending a request)."""
+        self._drain()
+        return self.drops
+
+    def given_up_since(self, mark: int) -> bool:
+        """The link dropped after ``mark`` and ZeroMQ gave it up (no reconnect): a protocol
+        error, i.e. a message above ZMQ_MAXMSGSIZE."""
+        self._drain()
+        dropped = self._dropped_at
+        return (
+            self.drops > mark
+            and dropped is not None
+            and time.monotonic() - dropped >= GIVEN_UP_AFTER_S
+        )
 
     def close(self) -> None:
         # without disable_monitor first, the socket's close never completes (nor frees its port)

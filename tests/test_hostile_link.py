@@ -381,16 +381,44 @@ def test_fake_robot_nested_and_oversized_replies(tmp_path: Path) -> None:
             robot.close()
     assert runs["empty"][0] == 0, runs["empty"]
     base_kb = runs["empty"][2]
-    for name, text in (("nested", "nested deeper"), ("bomb", "announces"), ("huge", None)):
+    # larger than the station accepts: ZeroMQ drops the link, from the first reply on, and
+    # the station tells that from a timeout (the link came straight back up)
+    too_large = "the robot's reply was larger than the station's limit of 8 MiB"
+    for name, text in (("nested", "nested deeper"), ("bomb", "announces"), ("huge", too_large)):
         code, err, rss_kb = runs[name]
         lines = [ln for ln in err.splitlines() if ln.strip()]
         assert len(lines) == 1 and "Traceback" not in err, err
-        if text is not None:
-            assert code == 1 and text in err and "bad_reply" in err, err
-        else:  # larger than the station accepts: ZeroMQ drops it, from the first reply on
-            assert code == 3, err
+        assert code == 1 and text in err and "bad_reply" in err, err
         # memory stays bounded: the 100 MiB reply would add at least its own size
         assert rss_kb < base_kb + 32_000, (name, rss_kb, base_kb)
+
+
+class HangUpRobot(FakeRobot):
+    """Reads the first request, then closes its socket (a robot that dies mid-request)."""
+
+    def _run(self) -> None:
+        while not self._stop and not self.sock.poll(50):
+            pass
+        self.sock.close(0)
+        while not self._stop:
+            time.sleep(0.05)
+
+    def close(self) -> None:
+        self._stop = True
+        self.thread.join()
+        self.ctx.term()
+
+
+def test_a_robot_that_hangs_up_is_not_taken_for_an_oversized_reply(tmp_path: Path) -> None:
+    lk = RobotLink.__new__(RobotLink)
+    _keys_only(lk, tmp_path)
+    robot = HangUpRobot(lk, [])
+    try:
+        code, err, _ = _run_station(lk, robot.port, "session", "list")
+    finally:
+        robot.close()
+    # ZeroMQ reconnects (and is refused): a link down, not a reply above the limit
+    assert code == 3 and "connection refused" in err and "larger" not in err, err
 
 
 def _keys_only(lk: RobotLink, root: Path) -> None:
