@@ -236,7 +236,10 @@ class RobotClient:
     def typed(self, op: str, kind: type[T], timeout_s: float | None = None, **args: Any) -> T:
         """``call``, with the result converted to ``kind``; RobotError(BAD_REPLY) if it
         does not match (msgspec names the field)."""
-        result = self.call(op, timeout_s, **args)
+        return self.result_as(op, self.call(op, timeout_s, **args), kind)
+
+    def result_as(self, op: str, result: Any, kind: type[T]) -> T:
+        """A reply's result (to ``op``) as ``kind``; RobotError(BAD_REPLY) if it does not match."""
         try:
             return msgspec.convert(result, type=kind)
         except msgspec.ValidationError as e:

@@ -89,7 +89,7 @@ def _authorized(cfg: StationConfig, public: bytes, timeout_s: float) -> Check:
     what = "authorized"
     try:
         with RobotClient(cfg) as c:
-            c.call("status", timeout_s=timeout_s)
+            c.status(timeout_s=timeout_s)
         return Check(what, True, "the robot answers this station")
     except RobotUnreachable as e:
         fix = f"on the robot: robotd keys authorize station.key ({fingerprint(public)})"

@@ -22,7 +22,7 @@ from rich.progress_bar import ProgressBar
 from rich.table import Table
 
 from shared.drive_patterns import Segment, SegmentPlayer, load_script, pattern
-from shared.protocol import ErrorCode
+from shared.protocol import DriveTelemetry, ErrorCode
 from station.client import RobotClient, RobotError, RobotTimeout
 from station.teleop_keys import SEND_HZ
 
@@ -94,7 +94,7 @@ def safe_call(client: RobotClient, op: str, **args: Any) -> tuple[bool, Any]:
 
 def robot_limits(client: RobotClient) -> tuple[float | None, float | None]:
     """The robot's (max_linear, max_angular), or Nones if its config does not say."""
-    drive = client.call("config").get("drive", {})
+    drive = client.config().get("drive", {})
     lin, ang = drive.get("max_linear"), drive.get("max_angular")
     return (
         float(lin) if isinstance(lin, int | float) else None,
@@ -140,7 +140,7 @@ def _progress(
     total: float,
     t: float,
     cmd: tuple[float, float],
-    drive: dict[str, Any] | None,
+    drive: DriveTelemetry | None,
     session: str | None,
 ) -> Table:
     i = _segment_index(segments, t)
@@ -152,7 +152,7 @@ def _progress(
     table.add_row("progress", ProgressBar(total=total, completed=min(t, total), width=30))
     table.add_row("time", f"{t:.1f} / {total:.1f} s")
     if drive is not None:
-        table.add_row("tracks", f"left {drive['left']:+.2f}  right {drive['right']:+.2f} m/s")
+        table.add_row("tracks", f"left {drive.left:+.2f}  right {drive.right:+.2f} m/s")
     table.add_row("recording", session or "no")
     return table
 
@@ -175,8 +175,8 @@ def run_segments(
     from rich.live import Live
 
     segments = scale_segments(segments, speed_scale)
-    status = client.call("status")
-    if status["drive"]["estop"]:
+    status = client.status()
+    if status.drive.estop:
         raise RobotError(
             ErrorCode.ESTOPPED, "the robot is e-stopped: release it first (station drive, key g)"
         )
@@ -200,8 +200,8 @@ def run_segments(
     with SignalGuard() as guard:
         try:
             if record_label is not None:
-                session = client.call("session_start", label=record_label)["id"]
-            drive: dict[str, Any] | None = None
+                session = client.session_start(record_label).id
+            drive: DriveTelemetry | None = None
             shown = -1.0
             with Live(console=console, auto_refresh=False, transient=False) as live:
                 t0 = time.monotonic()
@@ -211,7 +211,7 @@ def run_segments(
                     cmd = player.command(t)
                     if cmd is None:
                         break
-                    drive = client.call("drive", linear=cmd[0], angular=cmd[1])
+                    drive = client.drive(cmd[0], cmd[1])
                     if t - shown >= 0.2:
                         shown = t
                         view = _progress(title, segments, player.total, t, cmd, drive, session)

@@ -222,7 +222,7 @@ def open_archive(
         if not reply.ok:
             assert reply.error is not None
             raise RobotError(reply.error.code, reply.error.message)
-        return msgspec.convert(reply.result, type=ArchiveInfo)
+        return client.result_as("pull_open", reply.result, ArchiveInfo)
 
 
 def _transfer(
@@ -391,7 +391,7 @@ def pull_session(
         from station.client import RobotError
 
         try:
-            client.call("session_delete", id=session_id)
+            client.session_delete(session_id)
         except RobotError as e:
             raise RobotError(
                 e.code,

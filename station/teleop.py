@@ -45,8 +45,8 @@ from rich.live import Live
 from rich.table import Table
 from rich.text import Text
 
-from shared.protocol import ErrorCode, Telemetry
-from station.client import RobotClient, RobotTimeout
+from shared.protocol import ErrorCode, SessionSummary, Telemetry
+from station.client import RobotClient, RobotError, RobotTimeout
 from station.drive_run import SignalGuard, Terminated, robot_limits, safe_call
 from station.telemetry_view import telemetry_table
 from station.teleop_keys import KEY_HELP, MOTIONS, Command, KeyDecoder, TeleopMachine
@@ -224,15 +224,21 @@ class Teleop:
                 else:
                     self.say(f"{op}: {reply.error.code}: {reply.error.message}", "red")
                 continue
+            if op not in ("session_start", "session_stop"):
+                continue
+            try:
+                r = self.client.result_as(op, reply.result, SessionSummary)
+            except RobotError as e:  # a broken reply is said, the keyboard stays live
+                self.say(str(e), "red")
+                continue
             if op == "session_start":
-                self.recording, self.our_session = True, reply.result["id"]
+                self.recording, self.our_session = True, r.id
                 self.say(f"recording session {self.our_session}", "bold red")
-            elif op == "session_stop":
+            else:
                 self.recording = False
-                if reply.result["id"] == self.our_session:
+                if r.id == self.our_session:
                     self.our_session = None
-                r = reply.result
-                self.say(f"stopped session {r['id']} ({r['records']} records)")
+                self.say(f"stopped session {r.id} ({r.records} records)")
         self.link.forget_old(now)
 
     def drain_telemetry(self, now: float) -> None:
@@ -311,19 +317,19 @@ def run_teleop(
             "station drive: keyboard teleop needs a terminal (or use --pattern / --script)"
         )
     # before raw mode: a robot that is not there is a plain error, as for any command
-    status = client.call("status")
+    status = client.status()
     max_lin, max_ang = robot_limits(client)
     hold = {} if first_hold_s is None else {"first_hold_s": first_hold_s}
     machine = TeleopMachine(scale=speed_scale, max_linear=max_lin, max_angular=max_ang, **hold)
-    if status["drive"]["estop"]:
+    if status.drive.estop:
         machine.note_estopped()
     now = time.monotonic()
     run = Teleop(client, machine, LinkState(started_t=now))
-    run.recording = status["session"]["state"] == "recording"
+    run.recording = status.session.state == "recording"
     if machine.estopped:
         run.say("the robot is e-stopped: press g to release", "bold red")
     if record_label is not None:
-        run.our_session = client.call("session_start", label=record_label)["id"]
+        run.our_session = client.session_start(record_label).id
         run.recording = True
         run.say(f"recording session {run.our_session}", "bold red")
     decoder = KeyDecoder()
