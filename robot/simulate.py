@@ -10,13 +10,15 @@ from pathlib import Path
 
 from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
 
+from robot.arbiter import DriveArbiter
 from robot.clock import VirtualClock
 from robot.config import Config
-from robot.drive_source import make_drive_source
-from robot.pipeline import build_pipeline
+from robot.drive_source import DriveSource, make_drive_source
+from robot.pipeline import Pipeline, build_pipeline
 from robot.recorder import DiskFull
 from robot.rig import build_rig
 from shared.defaults import COMMAND_PERIOD_NS
+from shared.records import Record
 from shared.session import Manifest
 
 START_NS = 1_000_000_000
@@ -37,46 +39,20 @@ def simulate(
     rig = build_rig(cfg, clock, camera=camera)
     drive = make_drive_source(cfg, rig, START_NS, pattern=pattern, script=script)
     pipe = build_pipeline(cfg, rig, START_NS)
-    arbiter, sampler = pipe.arbiter, pipe.sampler
-    rate = cfg.session.rate_hz
-    period_ns = round(1e9 / rate)
+    period_ns = round(1e9 / cfg.session.rate_hz)
     recorder = pipe.new_recorder(out, label=label, start_ns=START_NS)
-    n = round(duration_s * rate)
+    n = round(duration_s * cfg.session.rate_hz)
     next_cmd = START_NS
-    bar = Progress(
-        TextColumn("simulating"),
-        BarColumn(),
-        TextColumn("{task.completed}/{task.total} records"),
-        TimeRemainingColumn(),
-        disable=not progress,
-    )
+    bar = _progress_bar(progress)
     try:
         with bar:
             task = bar.add_task("sim", total=n)
             for k in range(n):
                 tick = START_NS + (k + 1) * period_ns  # the first frame needs one period
-                # the control loop between ticks: commands at COMMAND_HZ, arbiter at its own rate
-                while True:
-                    t = min(next_cmd, arbiter.next_deadline(clock.now_ns()))
-                    if t > tick:
-                        break
-                    clock.set(t)
-                    if t == next_cmd:
-                        cmd = drive(t) if drive is not None else None
-                        if cmd is not None:
-                            arbiter.command(cmd[0], cmd[1], t)
-                        next_cmd += COMMAND_PERIOD_NS
-                    else:
-                        arbiter.update(t)
+                next_cmd = _drive_until(tick, clock, pipe.arbiter, drive, next_cmd)
                 clock.set(tick)
-                sampler.poll()
-                frame = rig.camera.latest() if rig.camera is not None else None
-                t_rec = frame.t_ns if frame is not None else tick
-                record = sampler.build(
-                    seq=k, t_ns=t_rec, tick_ns=tick, wake_ns=tick, frame=frame, late=False
-                )
                 try:
-                    recorder.append(record)
+                    recorder.append(_record_at(pipe, k, tick))
                 except DiskFull:
                     break  # the recorder has closed the session cleanly
                 if k % 50 == 0:
@@ -88,3 +64,43 @@ def simulate(
             recorder.close("error", clock.now_ns())
         rig.close()
     return recorder.manifest
+
+
+def _progress_bar(progress: bool) -> Progress:
+    return Progress(
+        TextColumn("simulating"),
+        BarColumn(),
+        TextColumn("{task.completed}/{task.total} records"),
+        TimeRemainingColumn(),
+        disable=not progress,
+    )
+
+
+def _drive_until(
+    tick: int, clock: VirtualClock, arbiter: DriveArbiter, drive: DriveSource | None, next_cmd: int
+) -> int:
+    """The control loop up to ``tick``: commands at COMMAND_HZ, the arbiter at its own rate.
+    Returns when the next command is due."""
+    while True:
+        t = min(next_cmd, arbiter.next_deadline(clock.now_ns()))
+        if t > tick:
+            return next_cmd
+        clock.set(t)
+        if t == next_cmd:
+            cmd = drive(t) if drive is not None else None
+            if cmd is not None:
+                arbiter.command(cmd[0], cmd[1], t)
+            next_cmd += COMMAND_PERIOD_NS
+        else:
+            arbiter.update(t)
+
+
+def _record_at(pipe: Pipeline, k: int, tick: int) -> Record:
+    """Record ``k``, at ``tick`` (the virtual clock is there): never late, by construction."""
+    camera = pipe.rig.camera
+    pipe.sampler.poll()
+    frame = camera.latest() if camera is not None else None
+    t_rec = frame.t_ns if frame is not None else tick
+    return pipe.sampler.build(
+        seq=k, t_ns=t_rec, tick_ns=tick, wake_ns=tick, frame=frame, late=False
+    )
