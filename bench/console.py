@@ -134,7 +134,7 @@ def page_counters(page: Any) -> tuple[int, int]:
 
 def phase(robot: Robot, seconds: float, console_pid: int | None, page: Any) -> Phase:
     with robot.client() as c:
-        c.call("session_start", label="bench-console")
+        c.session_start("bench-console")
         t0 = time.monotonic()
         cpu0 = robot.cpu_s()
         ccpu0 = proc_cpu_s(console_pid) if console_pid else 0.0
@@ -146,8 +146,8 @@ def phase(robot: Robot, seconds: float, console_pid: int | None, page: Any) -> P
         k = 0
         while time.monotonic() - t0 < seconds:
             t_send = time.monotonic_ns()
-            r = c.call("drive", linear=0.0, angular=0.2 if k % 2 else 0.25)
-            one_way.append((r["motors_set_ns"] - t_send) / 1e6)
+            r = c.drive(0.0, 0.2 if k % 2 else 0.25)
+            one_way.append((r.motors_set_ns - t_send) / 1e6)
             k += 1
             next_t += period
             wait = next_t - time.monotonic()
@@ -160,13 +160,13 @@ def phase(robot: Robot, seconds: float, console_pid: int | None, page: Any) -> P
         cpu = (robot.cpu_s() - cpu0) / wall * 100
         ccpu = (proc_cpu_s(console_pid) - ccpu0) / wall * 100 if console_pid else 0.0
         bcpu = (browser_cpu_s() - bcpu0) / wall * 100
-        session = c.call("status")["session"]
-        c.call("stop")
-        c.call("session_stop")
+        session = c.status().session
+        c.stop()
+        c.session_stop()
     p = Phase(
         console=console_pid is not None,
-        late_ticks=int(session["late_ticks"]),
-        records=int(session["records"]),
+        late_ticks=session.late_ticks,
+        records=session.records,
         robot_cpu=cpu,
         console_cpu=ccpu,
         browser_cpu=bcpu,
