@@ -15,7 +15,7 @@ from typing import Annotated, Any, Literal
 
 import msgspec
 
-from shared.defaults import CONTROL_PORT, KEY_PORT, TELEMETRY_PORT
+from shared.defaults import CONTROL_PORT, DEADMAN_S, HEARTBEAT_S, KEY_PORT, TELEMETRY_PORT
 from shared.textfile import read_user_text
 
 Pos = Annotated[float, msgspec.Meta(gt=0)]
@@ -41,7 +41,7 @@ class DriveConfig(_Strict):
     max_angular: Pos = 2.5  # rad/s
     max_linear_accel: Pos = 1.5  # m/s^2
     max_angular_accel: Pos = 8.0  # rad/s^2
-    deadman_s: Annotated[float, msgspec.Meta(gt=0, le=5)] = 0.5
+    deadman_s: Annotated[float, msgspec.Meta(gt=0, le=5)] = DEADMAN_S
     track_width: Pos = 0.36  # m, for mixing (linear, angular) into track speeds
     update_hz: Annotated[float, msgspec.Meta(ge=10, le=500)] = 50.0
 
@@ -191,7 +191,7 @@ class ServerConfig(_Strict):
     telemetry_hz: Annotated[float, msgspec.Meta(ge=5, le=50)] = 10.0
     keys_dir: str = ""  # the robot's key pair; empty: <state_dir>/keys
     authorized_keys_dir: str = ""  # station public keys; empty: <state_dir>/authorized_keys
-    heartbeat_s: Annotated[float, msgspec.Meta(gt=0, le=60)] = 1.0
+    heartbeat_s: Annotated[float, msgspec.Meta(gt=0, le=60)] = HEARTBEAT_S
     max_peers: Annotated[int, msgspec.Meta(ge=1, le=10_000)] = 64  # connections per socket
     key_port: Annotated[int, msgspec.Meta(ge=0, le=65535)] = (
         KEY_PORT  # public key for pinning; 0: off

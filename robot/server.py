@@ -43,6 +43,7 @@ from robot.peer_limit import PeerLimit
 from robot.recorder import DiskFull, SessionError
 from robot.telemetry import build_telemetry, drive_telemetry
 from shared import archive
+from shared.defaults import HEARTBEAT_MISSES
 from shared.keys import init_keys, load_secret
 from shared.protocol import (
     MAX_CHUNK_BYTES,
@@ -134,8 +135,8 @@ class ControlServer:
             sock.setsockopt(zmq.LINGER, 0)
             sock.setsockopt(zmq.HANDSHAKE_IVL, round(HANDSHAKE_S * 1000))
             sock.setsockopt(zmq.HEARTBEAT_IVL, ivl)
-            sock.setsockopt(zmq.HEARTBEAT_TIMEOUT, 3 * ivl)
-            sock.setsockopt(zmq.HEARTBEAT_TTL, 3 * ivl)
+            sock.setsockopt(zmq.HEARTBEAT_TIMEOUT, HEARTBEAT_MISSES * ivl)
+            sock.setsockopt(zmq.HEARTBEAT_TTL, HEARTBEAT_MISSES * ivl)
         # a peer that sends more than this is disconnected by ZeroMQ itself
         router.setsockopt(zmq.MAXMSGSIZE, MAX_REQUEST_BYTES)
         router.setsockopt(zmq.ROUTER_MANDATORY, 1)

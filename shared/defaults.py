@@ -17,3 +17,11 @@ COMMAND_PERIOD_NS = round(1e9 / COMMAND_HZ)
 CONTROL_PORT = 7711
 TELEMETRY_PORT = 7712
 KEY_PORT = 7713
+
+#: The robot stops its motors this long after the last drive command (``drive.deadman_s``).
+DEADMAN_S = 0.5
+
+#: ZMTP heartbeats on the control link, both ends: one every HEARTBEAT_S, and the link
+#: counts as dead after HEARTBEAT_MISSES of them go unanswered.
+HEARTBEAT_S = 1.0
+HEARTBEAT_MISSES = 3

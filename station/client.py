@@ -27,6 +27,7 @@ from typing import Any, TypeVar
 import msgspec
 import zmq
 
+from shared.defaults import HEARTBEAT_MISSES, HEARTBEAT_S
 from shared.keys import load_public, load_secret
 from shared.protocol import (
     MAX_CHUNK_BYTES,
@@ -106,8 +107,8 @@ def connect_socket(
     for opt, value in (options or {}).items():
         sock.setsockopt(opt, value)
     sock.setsockopt(zmq.LINGER, 0)
-    sock.setsockopt(zmq.HEARTBEAT_IVL, 1000)
-    sock.setsockopt(zmq.HEARTBEAT_TIMEOUT, 3000)
+    sock.setsockopt(zmq.HEARTBEAT_IVL, round(HEARTBEAT_S * 1000))
+    sock.setsockopt(zmq.HEARTBEAT_TIMEOUT, round(HEARTBEAT_MISSES * HEARTBEAT_S * 1000))
     if keys is not None:
         public, secret, server = keys
         sock.curve_publickey = public

@@ -23,6 +23,7 @@ from typing import Any
 
 import msgspec
 
+from shared.defaults import DEADMAN_S
 from shared.drive_patterns import PATTERNS, SegmentPlayer, pattern
 from shared.protocol import ErrorCode, Telemetry
 from shared.survey import DEFAULT_SURVEY, Survey, load_survey
@@ -119,7 +120,7 @@ class Hub:
             "limits": {
                 "linear": float(drive.get("max_linear", 0.5)),
                 "angular": float(drive.get("max_angular", 2.5)),
-                "deadman_s": float(drive.get("deadman_s", 0.5)),
+                "deadman_s": float(drive.get("deadman_s", DEADMAN_S)),
             },
             "robot_size": [float(body.get("length", 0.3)), float(body.get("width", 0.42))],
             "patterns": sorted(PATTERNS),
