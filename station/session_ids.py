@@ -2,19 +2,21 @@
 
 from __future__ import annotations
 
-from typing import Any
+from collections.abc import Sequence
+
+from shared.protocol import SessionSummary
 
 
-def resolve_session(rows: list[dict[str, Any]], text: str) -> str:
+def resolve_session(rows: Sequence[SessionSummary], text: str) -> str:
     """The one session ``text`` names in ``rows`` (session_list's); ValueError otherwise.
 
     An exact id wins, then a unique id prefix, then a unique label.
     """
-    ids = [r["id"] for r in rows]
+    ids = [r.id for r in rows]
     if text in ids:
         return text
     by_prefix = [i for i in ids if i.startswith(text)]
-    by_label = [r["id"] for r in rows if r.get("label") == text]
+    by_label = [r.id for r in rows if r.label == text]
     for found in (by_prefix, by_label):
         if len(found) == 1:
             return found[0]
@@ -26,5 +28,5 @@ def resolve_session(rows: list[dict[str, Any]], text: str) -> str:
     raise ValueError(f"no session on the robot has the id, id prefix or label {text!r}")
 
 
-def resolve_all(rows: list[dict[str, Any]], texts: list[str]) -> list[str]:
+def resolve_all(rows: Sequence[SessionSummary], texts: list[str]) -> list[str]:
     return [resolve_session(rows, t) for t in texts]

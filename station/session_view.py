@@ -2,9 +2,10 @@
 
 from __future__ import annotations
 
-from typing import Any
-
 from rich.table import Table
+
+from shared.protocol import SessionSummary
+from shared.session import Manifest
 
 
 def _started(wall: str) -> str:
@@ -12,7 +13,7 @@ def _started(wall: str) -> str:
     return wall.replace("T", " ")[:16] if wall else "-"
 
 
-def session_table(rows: list[dict[str, Any]]) -> Table:
+def session_table(rows: list[SessionSummary]) -> Table:
     t = Table(title="sessions on the robot")
     t.add_column("id", no_wrap=True)  # never cut: it is what the other commands take
     for col in ("label", "state"):
@@ -22,51 +23,47 @@ def session_table(rows: list[dict[str, Any]]) -> Table:
     t.add_column("started (UTC)", no_wrap=True)
     for r in rows:
         t.add_row(
-            r["id"],
-            r["label"],
-            r["state"],
-            str(r["records"]),
-            f"{r['bytes'] / 1e6:.1f}",
-            f"{r['duration_s'] / 60:.1f}",
-            _started(r["wall_clock_start"]),
+            r.id,
+            r.label,
+            r.state,
+            str(r.records),
+            f"{r.bytes / 1e6:.1f}",
+            f"{r.duration_s / 60:.1f}",
+            _started(r.wall_clock_start),
         )
     return t
 
 
-def manifest_table(m: dict[str, Any]) -> Table:
+def manifest_table(m: Manifest) -> Table:
     """The manifest's facts a person asks about; ``--json`` gives all of it."""
-    counts = m.get("counts", {})
-    t = Table(title=f"session {m['id']}", show_header=False)
+    counts = m.counts
+    t = Table(title=f"session {m.id}", show_header=False)
     t.add_column("what", style="bold")
     t.add_column("value")
-    start, stop = m.get("start_ns"), m.get("stop_ns")
-    duration = f"{(stop - start) / 1e9:.1f} s" if start is not None and stop else "(recording)"
+    duration = f"{(m.stop_ns - m.start_ns) / 1e9:.1f} s" if m.stop_ns else "(recording)"
     rows = [
-        ("label", m.get("label") or "-"),
-        ("state", f"{m['state']}" + (f" ({m['stop_reason']})" if m.get("stop_reason") else "")),
-        ("started", f"{m.get('wall_clock_start', '-')} (robot's wall clock)"),
+        ("label", m.label or "-"),
+        ("state", m.state + (f" ({m.stop_reason})" if m.stop_reason else "")),
+        ("started", f"{m.wall_clock_start or '-'} (robot's wall clock)"),
         ("duration", duration),
-        ("rate", f"{m.get('rate_hz', 0):g} Hz"),
-        ("records", f"{counts.get('records', 0)} ({counts.get('late_ticks', 0)} late)"),
-        ("camera frames", str(counts.get("frames", 0))),
-        ("LiDAR scans", str(counts.get("lidar_scans", 0))),
-        ("size", f"{counts.get('bytes', 0) / 1e6:.1f} MB"),
-        ("simulated", "yes" if m.get("simulated") else "no"),
-        ("software", str(m.get("software_version", "-"))),
+        ("rate", f"{m.rate_hz:g} Hz"),
+        ("records", f"{counts.records} ({counts.late_ticks} late)"),
+        ("camera frames", str(counts.frames)),
+        ("LiDAR scans", str(counts.lidar_scans)),
+        ("size", f"{counts.bytes / 1e6:.1f} MB"),
+        ("simulated", "yes" if m.simulated else "no"),
+        ("software", m.software_version or "-"),
     ]
-    devices = m.get("config", {}).get("devices", {})
+    devices = m.config.get("devices", {})
     if devices:
         rows.append(
             ("devices", ", ".join(f"{k}: {v.get('backend', '?')}" for k, v in devices.items()))
         )
-    survey = m.get("survey", {})
-    if survey:
-        rows.append(("survey", f"{len(survey.get('floor_markers', []))} floor markers"))
-    rec = m.get("recovery")
-    if rec:
-        rows.append(
-            ("recovered", f"kept {rec['records_kept']} records, cut {rec['bytes_cut']} bytes")
-        )
+    if m.survey:
+        rows.append(("survey", f"{len(m.survey.get('floor_markers', []))} floor markers"))
+    rec = m.recovery
+    if rec is not None:
+        rows.append(("recovered", f"kept {rec.records_kept} records, cut {rec.bytes_cut} bytes"))
     for k, v in rows:
         t.add_row(k, v)
     return t

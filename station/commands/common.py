@@ -9,6 +9,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 if TYPE_CHECKING:
+    from station.client import RobotClient
     from station.config import StationConfig
 
 
@@ -106,7 +107,7 @@ def station_config(args: argparse.Namespace) -> StationConfig:
     return load_station_config(getattr(args, "config", None), overrides)
 
 
-def connect(args: argparse.Namespace) -> Any:
+def connect(args: argparse.Namespace) -> RobotClient:
     from station.client import RobotClient
 
     if args.insecure:

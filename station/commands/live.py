@@ -6,7 +6,14 @@ import argparse
 import json
 from typing import Any
 
-from station.commands.common import add_link_args, connect, console, rich_console, station_config
+from station.commands.common import (
+    add_link_args,
+    connect,
+    console,
+    print_json,
+    rich_console,
+    station_config,
+)
 
 
 def add_parser(sub: Any) -> None:
@@ -65,7 +72,7 @@ def cmd_status(args: argparse.Namespace) -> int:
 
     with connect(args) as client:
         if args.json and not args.watch:
-            print(json.dumps(client.call("status"), indent=2))
+            print_json(client.status())
             return 0
         if not args.watch:
             console.print(telemetry_table(client.telemetry(timeout_s=client.cfg.timeout_s)))
@@ -105,9 +112,9 @@ def cmd_estop(args: argparse.Namespace) -> int:
     """Latch the e-stop (it survives a robotd restart), or release it."""
     with connect(args) as client:
         if args.action == "release":
-            client.call("release")
+            client.release()
             print("e-stop released: the robot may drive again")
         else:
-            client.call("estop")
+            client.estop()
             print("E-STOP latched (kept across robotd restarts): `station estop release` to drive")
     return 0

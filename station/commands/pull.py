@@ -118,7 +118,7 @@ def _session_ids(client: RobotClient, args: argparse.Namespace) -> tuple[list[st
     for word in args.ids:  # a path in it is no id, prefix or label: refused unasked
         if any(c in word for c in "/\\\0") or word in (".", ".."):
             validate_session_id(word)
-    listed = client.call("session_list")
+    listed = client.session_list()
     return [validate_session_id(i) for i in resolve_all(listed, list(args.ids))], []
 
 

@@ -4,9 +4,13 @@ from __future__ import annotations
 
 import argparse
 import sys
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from station.commands.common import add_link_args, connect, console, print_json
+
+if TYPE_CHECKING:
+    from shared.protocol import SessionSummary
+    from station.client import RobotClient
 
 
 def add_parser(sub: Any) -> None:
@@ -40,49 +44,47 @@ def cmd_session(args: argparse.Namespace) -> int:
 
     with connect(args) as client:
         sub = args.session_command
-        if sub == "start":
-            result = client.call("session_start", label=args.label)
-        elif sub == "stop":
-            result = client.call("session_stop")
-        elif sub == "list":
-            result = client.call("session_list")
-            if not args.json:
-                console.print(session_table(result))
-                return 0
-        else:
-            rows = client.call("session_list")
-            sid = resolve_session(rows, args.id)  # an id, a unique prefix, or a label
-            if sub == "delete":
-                return _delete_session(client, next(r for r in rows if r["id"] == sid), args)
-            result = client.call("session_info", id=sid)
-            if not args.json:
-                console.print(manifest_table(result))
-                return 0
+        if sub in ("start", "stop"):
+            s = client.session_start(args.label) if sub == "start" else client.session_stop()
+            if args.json:
+                print_json(s)
+            else:
+                print(f"{sub}: session {s.id} ({s.state}, {s.records} records)")
+            return 0
+        rows = client.session_list()
+        if sub == "list":
+            if args.json:
+                print_json(rows)
+            else:
+                console.print(session_table(rows))
+            return 0
+        sid = resolve_session(rows, args.id)  # an id, a unique prefix, or a label
+        if sub == "delete":
+            return _delete_session(client, next(r for r in rows if r.id == sid), args)
+        manifest = client.session_info(sid)
         if args.json:
-            print_json(result)
+            print_json(manifest)
         else:
-            print(f"{sub}: session {result['id']} ({result['state']}, {result['records']} records)")
+            console.print(manifest_table(manifest))
     return 0
 
 
-def _delete_session(client: Any, row: dict[str, Any], args: argparse.Namespace) -> int:
+def _delete_session(client: RobotClient, row: SessionSummary, args: argparse.Namespace) -> int:
     """Asks first (or takes --yes); the robot itself refuses the session it is recording."""
-    sid = row["id"]
-    if row["state"] == "recording":
+    sid = row.id
+    if row.state == "recording":
         raise ValueError(f"session {sid} is recording: stop it first (station session stop)")
     if not args.yes:
         if not sys.stdin.isatty():
             raise ValueError(f"delete {sid}: confirm with --yes (no terminal to ask on)")
-        what = (
-            f"{row['label'] or 'no label'}, {row['records']} records, {row['bytes'] / 1e6:.1f} MB"
-        )
+        what = f"{row.label or 'no label'}, {row.records} records, {row.bytes / 1e6:.1f} MB"
         answer = input(f"delete session {sid} ({what}) on the robot? [y/N] ")
         if answer.strip().lower() not in ("y", "yes"):
             print("not deleted")
             return 1
-    result = client.call("session_delete", id=sid)
+    deleted = client.session_delete(sid)
     if args.json:
-        print_json(result)
+        print_json({"deleted": deleted})
     else:
         print(f"deleted session {sid} on the robot")
     return 0
