@@ -376,7 +376,10 @@ def test_fake_robot_nested_and_oversized_replies(tmp_path: Path) -> None:
                          ("huge", [huge])):  # fmt: skip
         robot = FakeRobot(lk, frames)
         try:
-            runs[name] = _run_station(lk, robot.port, "session", "list")
+            # the fake robot takes a while to encrypt 100 MiB on a busy machine: the station
+            # must still be waiting when the reply (and the drop) comes
+            wait = "60" if name == "huge" else "3"
+            runs[name] = _run_station(lk, robot.port, "session", "list", timeout=wait)
         finally:
             robot.close()
     assert runs["empty"][0] == 0, runs["empty"]
@@ -438,7 +441,7 @@ def _keys_only(lk: RobotLink, root: Path) -> None:
     lk.env["ODOMLAB_STATION_CONFIG"] = str(lk.config)
 
 
-def _run_station(lk: RobotLink, port: int, *args: str) -> tuple[int, str, int]:
+def _run_station(lk: RobotLink, port: int, *args: str, timeout: str = "3") -> tuple[int, str, int]:
     """(exit code, stderr, peak RSS in kB) of one station command against ``port``.
 
     The peak is the station's own (VmHWM of its address space, which exec made new);
@@ -446,7 +449,7 @@ def _run_station(lk: RobotLink, port: int, *args: str) -> tuple[int, str, int]:
     """
     proc = subprocess.Popen(
         [sys.executable, "-m", "station.cli", *args, "--control-port", str(port),
-         "--timeout", "3"],
+         "--timeout", timeout],
         stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, env=lk.env, cwd=REPO,
     )  # fmt: skip
     peak = 0
