@@ -125,7 +125,7 @@ class LinkWatch:
         return None
 
     def mark(self) -> int:
-        """A mark to give ``dropped_since`` (take it just before sending a request)."""
+        """A mark to give ``given_up_since`` (take it just before sending a request)."""
         self._drain()
         return self.drops
 
