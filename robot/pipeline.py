@@ -66,5 +66,6 @@ def build_pipeline(cfg: Config, rig: Rig, now_ns: int) -> Pipeline:
         camera=rig.camera,
         lidar=rig.lidar,
         drive_state=arbiter.state,
+        extras=rig.extras,
     )
     return Pipeline(cfg, rig, arbiter, sampler)
