@@ -10,9 +10,11 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+import pytest
 
 from shared.session import read_manifest
 from station.odometry.methods import METHODS
+from station.report.slam_section import INPUTS
 from tests.conftest import robotd, station
 from tests.test_lidar_methods import CONFIGS, LOOP
 
@@ -57,7 +59,8 @@ def test_process_two_sessions_builds_the_report(tmp_path: Path) -> None:
     # bars, the best few, error over, pose over time, RPE, one per method; the session has
     # LiDAR scans: a map from the ground truth and one per method
     plots = 5 + len(METHODS)
-    assert len(images) == plots + 1 + len(session["maps"]["methods"])
+    slam_maps = session["slam_experiment"]["maps"]["methods"]  # the SLAM experiment's maps
+    assert len(images) == plots + 1 + len(session["maps"]["methods"]) + len(slam_maps)
     for k, data in enumerate(images):
         img = cv2.imdecode(np.frombuffer(base64.b64decode(data), np.uint8), cv2.IMREAD_COLOR)
         assert img is not None and img.shape[0] > 300 and img.shape[1] > 500
@@ -114,7 +117,27 @@ def test_process_draws_and_scores_maps_of_a_session_with_lidar(tmp_path: Path) -
     assert maps["methods"]["rotary+gyro"]["reference_in"] > 0.95
     assert score["rotary+gyro"] > 0.95 and score["generalized"] > 0.9
     assert score["rotary"] < 0.8 and score["icp"] > score["rotary"]
+    # the third paper's experiment: each SLAM method from each odometry input
+    rows = {(r["method"], r["odometry"]): r for r in session["slam_experiment"]["rows"]}
+    assert set(rows) == {(m, od) for m in ("slam-rbpf", "slam-graph") for od, _ in INPUTS}
+    for (m, od), r in rows.items():
+        assert r["skipped"] is None and r["map_in_reference"] is not None, (m, od)
+        # the LiDAR-only runs are the methods of the main table, not run twice
+        if od == "none":
+            assert r["ate_rmse_m"] == pytest.approx(session["methods"][m]["ate_rmse_m"])
+        else:
+            assert r["odometry_ate_rmse_m"] == session["methods"][od]["ate_rmse_m"]
+    # measured: the IMU alone 12 cm, the wheels alone 16 cm; SLAM from them 0.5-1.5 cm, maps >= 98 %
+    for m in ("slam-rbpf", "slam-graph"):
+        for od in ("imu", "rotary"):
+            assert rows[m, od]["ate_rmse_m"] < 0.25 * rows[m, od]["odometry_ate_rmse_m"], (m, od)
+        assert rows[m, "rotary"]["map_in_reference"] > maps["methods"]["rotary"]["in_reference"]
+    slam_maps = session["slam_experiment"]["maps"]["methods"]
+    assert set(slam_maps) == {f"{m} from {dict(INPUTS)[od]}" for m, od in rows}
     html = (out / "report.html").read_text()
+    assert "SLAM from each odometry input" in html
+    for name in slam_maps:
+        assert f'alt="SLAM map: {name}"' in html
     assert "Occupancy-grid maps from the LiDAR scans" in html
     for name in ("reference", *maps["methods"]):
         assert f'alt="map: {name}"' in html
@@ -132,6 +155,8 @@ def test_process_draws_and_scores_maps_of_a_session_with_lidar(tmp_path: Path) -
     (plain,) = json.loads((tmp_path / "plain" / "results.json").read_text())["sessions"]
     assert plain["maps"] is None and "icp" in plain["skipped"]
     assert "Occupancy-grid" not in (tmp_path / "plain" / "report.html").read_text()
+    assert plain["slam_experiment"] is None
+    assert "SLAM from each" not in (tmp_path / "plain" / "report.html").read_text()
     # --methods: only those run (and map); a name that is none is refused in one line
     p = station(
         "process", str(folders["loop"]), "--methods", "rotary,icp", "-o", str(tmp_path / "two")
@@ -142,6 +167,7 @@ def test_process_draws_and_scores_maps_of_a_session_with_lidar(tmp_path: Path) -
         "rotary",
         "icp",
     }
+    assert two["slam_experiment"] is None  # no SLAM method asked for: no experiment
     p = station("process", str(folders["loop"]), "--methods", "rotary,bogus", "-o", str(tmp_path))
     assert p.returncode == 2 and "unknown odometry method 'bogus'" in p.stderr
     assert "Traceback" not in p.stderr

@@ -32,6 +32,7 @@ from station.groundtruth.pipeline import GroundTruth, Options, run_random_access
 from station.groundtruth.sources import SessionFrames
 from station.odometry.source import OdometryError
 from station.report.maps import MapSection
+from station.report.slam_section import SlamSection
 
 
 @dataclass
@@ -57,6 +58,7 @@ class SessionResult:
     skipped: dict[str, str] = field(default_factory=dict)  # method -> why
     warnings: list[str] = field(default_factory=list)  # "method: what", from the methods
     maps: MapSection | None = None  # None: no LiDAR scans (or none inside the trajectories)
+    slam: SlamSection | None = None  # SLAM from each odometry input (None: not run)
 
 
 Truth = tuple[Trajectory, str, dict[str, Any], GroundTruth | None]  # see ground_truth

@@ -13,6 +13,7 @@ from shared.atomic import write_atomic
 from station.report import plots
 from station.report.collect import SessionResult, summary_row
 from station.report.maps import MAX_SCANS, MapScore, MapSection
+from station.report.slam_section import SlamSection
 
 
 def _img(png: bytes, alt: str) -> str:
@@ -118,6 +119,51 @@ def _maps(s: SessionResult) -> str:
     )
 
 
+def _cm(v: float | None) -> str:
+    return "-" if v is None else f"{v * 100:.1f}"
+
+
+def _slam(s: SessionResult) -> str:
+    """The third paper's experiment: SLAM from each odometry input, table and maps."""
+    sec: SlamSection | None = s.slam
+    if sec is None:
+        return ""
+    head = (
+        "<tr><th>odometry input</th><th>SLAM</th><th>ATE RMSE (cm)</th>"
+        "<th>the odometry alone: ATE RMSE (cm)</th><th>its walls matching the reference's (%)</th>"
+        "<th>the reference's walls in it (%)</th><th>CPU s</th><th>note</th></tr>"
+    )
+    rows = []
+    for r in sec.rows:
+        cpu = "-" if r.cpu_s is None else f"{r.cpu_s:.1f}"
+        note = r.skipped or ("" if r.cpu_s is not None else "the method of the table above")
+        rows.append(
+            f"<tr><td>{html.escape(r.input_label)}</td><td>{html.escape(r.method)}</td>"
+            f"<td>{_cm(r.ate_m)}</td><td>{_cm(r.odometry_ate_m)}</td>"
+            f"<td>{_pct(r.map.in_reference if r.map else None)}</td>"
+            f"<td>{_pct(r.map.reference_in if r.map else None)}</td><td>{cpu}</td>"
+            f"<td>{html.escape(note)}</td></tr>"
+        )
+    m = sec.maps
+    shown = [] if m is None else m.methods
+    images = [_img(x.png.read_bytes(), f"SLAM map: {x.name}") for x in shown]
+    scans = "" if m is None else f" Every map draws the same {m.scans} scans."
+    return (
+        "<h3>SLAM from each odometry input (the third paper's experiment)</h3>"
+        "<p class=small>As the Generalized Odometry paper runs GMapping from LiDAR-only, "
+        "encoder, IMU and generalized odometry: each SLAM method (slam-rbpf, the paper's "
+        "particle filter, whose proposal is the odometry's step refined by its own scan "
+        "matching; slam-graph, the pose graph with loop closures, whose ICP front end takes "
+        "its guesses from the odometry) fed by each odometry input, ours included "
+        "(encoder+gyro, the EKF). Each trajectory is scored against the ground truth (ATE "
+        "after the best SE(2) fit, beside the odometry's own), each map against the map from "
+        f"the ground-truth poses, as above.{scans} CPU s: the run's CPU time on one core, its "
+        "odometry included.</p>"
+        f"<table>{head}{''.join(rows)}</table>"
+        f"<div class=grid>{''.join(images)}</div>"
+    )
+
+
 CSS = """body{font-family:sans-serif;max-width:1200px;margin:auto;padding:1em}
 table{border-collapse:collapse;font-size:13px}td,th{border:1px solid #ccc;padding:3px 6px}
 th{background:#eee}img{max-width:100%}.small{font-size:12px;color:#555}
@@ -168,6 +214,7 @@ def write_report(sessions: list[SessionResult], out: Path, extra: dict[str, Any]
             )
         parts.append("</div>")
         parts.append(_maps(s))
+        parts.append(_slam(s))
         parts.append(
             "<details><summary>parameters</summary><pre>"
             + html.escape(json.dumps({r.name: r.params for r in s.methods}, indent=1, default=str))
@@ -199,6 +246,7 @@ def write_results(sessions: list[SessionResult], out: Path, extra: dict[str, Any
                 "skipped": s.skipped,
                 "warnings": s.warnings,
                 "maps": s.maps.to_json(out) if s.maps is not None else None,
+                "slam_experiment": s.slam.to_json(out) if s.slam is not None else None,
             }
             for s in sessions
         ],

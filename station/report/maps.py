@@ -152,9 +152,9 @@ def _title(name: str, a: float | None, b: float | None, clipped: bool) -> str:
     if a is None or b is None:
         return f"{name}: no walls to compare"
     cut = " (cut: drifted off)" if clipped else ""
-    return (
-        f"{name}: {a:.0%} of its walls match the reference, {b:.0%} of the reference's in it{cut}"
-    )
+    what = f"{a:.0%} of its walls match the reference, {b:.0%} of the reference's in it{cut}"
+    # a long name on a line of its own: the title would run past the figure
+    return f"{name}:{chr(10) if len(name) > 14 else ' '}{what}"
 
 
 def _path_in(poses: FloatArray, box: Box) -> FloatArray:

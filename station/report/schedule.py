@@ -35,6 +35,7 @@ from station.odometry import calibrated as calib
 from station.odometry.methods import METHODS
 from station.report import tasks
 from station.report.collect import SessionResult, Truth, ground_truth
+from station.report.slam_section import SlamRun, fed_inputs, slam_methods
 
 T = TypeVar("T")
 Done = Callable[[int, str], None]  # (row, what finished): for the progress display
@@ -110,6 +111,7 @@ class _Session:
     waiting: int  # method groups and models not back yet
     truth: Truth | None = None
     outcomes: dict[str, tasks.Outcome] = field(default_factory=dict)
+    slam: dict[str, list[SlamRun]] = field(default_factory=dict)  # odometry input -> runs
 
 
 @dataclass
@@ -135,10 +137,14 @@ class Processing:
                 f"learned: {m.stem}", f"network from {m}", f"learned_{m.stem}.tum"
             )
         self._order = [*self.methods, *(m.name for m in self.models)]
+        # the report's SLAM experiment: the SLAM methods asked for, from each odometry input
+        self._slam = slam_methods(self.methods)
+        self._slam_inputs = fed_inputs() if self._slam else []
 
     def rows(self) -> list[tuple[str, int]]:
         """(name, tasks) per row of the progress display: the sessions, then the calibration."""
-        per = len(self._groups) + len(self.models) + 2  # + ground truth, evaluation and maps
+        per = len(self._groups) + len(self.models) + len(self._slam_inputs)
+        per += 2  # ground truth, evaluation and maps
         rows = [(f.name, per) for f in self.sessions]
         if self.cal_session is not None:
             rows.append((f"{self.cal_session.name} (calibration)", 2))
@@ -150,7 +156,8 @@ class Processing:
         finished = queue.SimpleQueue()
         pending = 0
         results: list[SessionResult | None] = [None] * len(self.sessions)
-        states = [_Session(f, len(self._groups) + len(self.models)) for f in self.sessions]
+        waiting = len(self._groups) + len(self.models) + len(self._slam_inputs)
+        states = [_Session(f, waiting) for f in self.sessions]
 
         def submit(row: int, what: str, then: Callable[[Any], None], fn: Any, *args: Any) -> None:
             nonlocal pending
@@ -162,6 +169,14 @@ class Processing:
             def then(value: list[tasks.Outcome] | tasks.Outcome) -> None:
                 for o in value if isinstance(value, list) else [value]:
                     states[i].outcomes[o.name] = o
+                states[i].waiting -= 1
+                maybe_finish(i)
+
+            return then
+
+        def slam_runs(i: int, odometry: str) -> Callable[[list[SlamRun]], None]:
+            def then(runs: list[SlamRun]) -> None:
+                states[i].slam[odometry] = runs
                 states[i].waiting -= 1
                 maybe_finish(i)
 
@@ -180,13 +195,14 @@ class Processing:
                 return
             ordered = [s.outcomes[n] for n in self._order]
             out = self.out / s.folder.name
+            runs = [r for od in self._slam_inputs for r in s.slam[od]] if self._slam else None
 
             def then(r: SessionResult) -> None:
                 results[i] = r
 
             submit(
                 i, "evaluation, maps", then, tasks.finish_session, s.folder, s.truth, ordered,
-                self._labels, out,
+                self._labels, out, runs,
             )  # fmt: skip
 
         def method_tasks(i: int, calibrated: bool, shared: bool | None = None) -> None:
@@ -223,6 +239,12 @@ class Processing:
         inline = isinstance(ex, InlineExecutor)
         for shared in (None,) if inline else (True, False):
             for i in range(len(self.sessions)):
+                if shared is not False:  # (costly: with the shared results)
+                    for od in self._slam_inputs:
+                        submit(
+                            i, f"SLAM from {od}", slam_runs(i, od), tasks.run_slam_input,
+                            self.sessions[i], od, self._slam,
+                        )  # fmt: skip
                 method_tasks(i, calibrated=False, shared=shared)
                 if self.cal_session is None:  # the calibrated method (if asked) says it has none
                     method_tasks(i, calibrated=True, shared=shared)

@@ -32,6 +32,7 @@ from station.odometry.source import OdometryError, OdometryInput, load_session
 from station.odometry.tracks import OdometryWarning
 from station.report.collect import MethodResult, SessionResult, Truth, evaluate_both, params_dict
 from station.report.maps import MapSection, session_maps
+from station.report.slam_section import SlamRun, build_section, run_input
 
 #: sessions a worker keeps loaded: the one it works on and the next
 KEEP_LOADED = 2
@@ -151,17 +152,26 @@ def draw_maps(
     return session_maps(data.scans, data.scan_t_ns, reference, reference_source, sources, out)
 
 
+def run_slam_input(folder: Path, odometry: str, methods: list[str]) -> list[SlamRun]:
+    """The SLAM methods fed by one odometry input (the report's SLAM experiment)."""
+    data = session_input(folder)
+    with _lock:
+        return run_input(data, odometry, methods)
+
+
 def finish_session(
     folder: Path,
     truth: Truth,
     outcomes: list[Outcome],
     labels: dict[str, Label],
     out: Path,
+    slam_runs: list[SlamRun] | None = None,
 ) -> SessionResult:
     """Evaluate every outcome against the ground truth, write the TUM files, draw the maps.
 
     ``outcomes`` are in the report's order (the methods', then the models'),
-    ``labels`` name them in the report.
+    ``labels`` name them in the report; ``slam_runs`` are the SLAM experiment's
+    runs from the odometry inputs (its LiDAR-only runs are the SLAM methods' outcomes).
     """
     gt, gt_source, quality, gtr = truth
     manifest = read_manifest(folder)
@@ -187,4 +197,15 @@ def finish_session(
         )
     sources = [(r.name, r.origin.transform.apply(r.trajectory)) for r in res.methods]
     res.maps = draw_maps(folder, gt, gt_source, sources, out / "maps")
+    if slam_runs is not None:
+        own = [
+            SlamRun(o.name, "none", o.trajectory, o.skipped)
+            for o in outcomes
+            if o.name.startswith("slam-") and getattr(o.params, "odometry", None) == "none"
+        ]
+        alone = {r.name: r.se2.ate.rmse for r in res.methods}
+        data = session_input(folder)
+        res.slam = build_section(
+            data.scans, data.scan_t_ns, gt, gt_source, own + slam_runs, alone, out / "slam-maps"
+        )
     return res
