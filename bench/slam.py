@@ -2,7 +2,7 @@
 
 For each log in ``../shared/data/carmen/`` and each of: the robust front end
 alone (``front``), graph SLAM (``graph``), the particle filter (``rbpf``,
-30 particles, on the first ``--rbpf-scans`` scans: it is far slower) and
+30 particles, on whole logs or the first ``--rbpf-scans``) and
 KISS-ICP as the front-end baseline (scans stacked in three layers, z = -0.5,
 0, 0.5 m, so its 3-D registration is constrained; no guess, as ours):
 
@@ -20,7 +20,7 @@ and peak memory are its own. Goals (issue 14): front end median <= 2 cm and
 <= 30 cm; graph >= 20 scans/s, rbpf >= 5 scans/s.
 
     python bench/slam.py [--logs aces,seattle] [--methods front,graph,rbpf,kiss]
-                         [--rbpf-scans 120]
+                         [--rbpf-scans N] [--jobs N]
 """
 
 from __future__ import annotations
@@ -34,8 +34,10 @@ import argparse  # noqa: E402
 import json  # noqa: E402
 import math  # noqa: E402
 import resource  # noqa: E402
+import shutil  # noqa: E402
 import subprocess  # noqa: E402
 import sys  # noqa: E402
+import tempfile  # noqa: E402
 import time  # noqa: E402
 from pathlib import Path  # noqa: E402
 from typing import Any  # noqa: E402
@@ -76,21 +78,51 @@ def kiss_poses(scans: list[Scan2D]) -> np.ndarray:
     return np.array(out)
 
 
-def one(log_path: Path, method: str, rbpf_scans: int) -> list[dict[str, object]]:
+def _front(
+    scans: list[Scan2D], t: np.ndarray, cache: Path | None
+) -> tuple[tuple[Trajectory, list[bool], int], float]:
+    """The front end's result and its CPU time, from ``cache`` when an earlier child left it.
+
+    The graph's child runs the front end first and leaves it there; the rbpf's
+    child of the same log (and scans) reuses it, and counts its CPU time as its own.
+    """
+    from station.slam.run import front_end
+
+    if cache is not None and cache.exists():
+        z = np.load(cache)
+        tr = Trajectory(z["t"], z["x"], z["y"], z["th"])
+        return (tr, [bool(v) for v in z["flagged"]], int(z["searched"])), float(z["cpu"])
+    t0 = time.process_time()
+    fe = front_end(scans, t, None)
+    cpu = time.process_time() - t0
+    if cache is not None:
+        tr = fe[0]
+        tmp = cache.with_suffix(".part.npz")
+        np.savez(
+            tmp, t=tr.t_ns, x=tr.x, y=tr.y, th=tr.theta, flagged=fe[1], searched=fe[2], cpu=cpu
+        )
+        tmp.replace(cache)
+    return fe, cpu
+
+
+def one(
+    log_path: Path, method: str, rbpf_scans: int, cache_dir: Path | None = None
+) -> list[dict[str, object]]:
     """Rows for ``method`` on one log; ``graph`` also gives the front end's row (it runs it)."""
-    from station.slam.run import front_end, run_slam
+    from station.slam.run import run_slam
 
     log = read_carmen(log_path)
-    scans = log.scans[:rbpf_scans] if method == "rbpf" else log.scans
+    scans = log.scans[:rbpf_scans] if method == "rbpf" and rbpf_scans > 0 else log.scans
     t = scan_times_ns(scans)
-    t0 = time.process_time()
     runs: list[tuple[str, np.ndarray, float, dict[str, object]]] = []
+    cache = None if cache_dir is None else cache_dir / f"{log_path.name}.{len(scans)}.npz"
+    t0 = time.process_time()
     if method == "kiss":
         est = kiss_poses(scans)
         runs.append(("kiss", est, time.process_time() - t0, {}))
     else:
-        fe = front_end(scans, t, None)
-        t_front = time.process_time() - t0
+        fe, t_front = _front(scans, t, cache)
+        t0 = time.process_time() - t_front  # the front end's CPU time counts for the method
         tr = fe[0]
         fest = np.column_stack((tr.x, tr.y, tr.theta))
         if method in ("front", "graph"):
@@ -154,7 +186,8 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--logs", default="", help="comma-separated log names (default: all)")
     ap.add_argument("--methods", default=",".join(METHODS))
-    ap.add_argument("--rbpf-scans", type=int, default=120)
+    ap.add_argument("--rbpf-scans", type=int, default=0, help="rbpf on the first N (0: all)")
+    ap.add_argument("--cache", type=Path, help=argparse.SUPPRESS)
     ap.add_argument("--one", nargs=2, metavar=("LOG", "METHOD"), help=argparse.SUPPRESS)
     ap.add_argument("--json", type=Path, help="also write the rows here")
     ap.add_argument("--jobs", type=int, default=1, help="children at once (each on one core)")
@@ -163,7 +196,7 @@ def main() -> int:
         if hasattr(os, "sched_setaffinity"):
             cores = sorted(os.sched_getaffinity(0))
             os.sched_setaffinity(0, {cores[int(os.environ.get("BENCH_CORE", "0")) % len(cores)]})
-        print(json.dumps(one(Path(args.one[0]), args.one[1], args.rbpf_scans)))
+        print(json.dumps(one(Path(args.one[0]), args.one[1], args.rbpf_scans, args.cache)))
         return 0
     if not CARMEN.is_dir():
         print(f"no logs: {CARMEN} is missing (see its README)")
@@ -176,14 +209,16 @@ def main() -> int:
     console = Console(width=160)
     rows: list[dict[str, object]] = []
     env = {**os.environ, "PYTHONPATH": str(REPO)}
-    todo = [(log, m) for log in logs for m in methods]
+    # rbpf last: its child reuses the front end the graph's child left in the cache
+    todo = [(log, m) for m in sorted(methods, key=lambda m: m == "rbpf") for log in logs]
+    cache_dir = Path(tempfile.mkdtemp(prefix="slam-bench-"))
     running: list[tuple[Path, str, subprocess.Popen[str]]] = []
     # scans/s is CPU time (process_time), so children sharing the machine do not skew it
     while todo or running:
         while todo and len(running) < max(args.jobs, 1):
             log, m = todo.pop(0)
             cmd = [sys.executable, __file__, "--one", str(log), m]
-            cmd += ["--rbpf-scans", str(args.rbpf_scans)]
+            cmd += ["--rbpf-scans", str(args.rbpf_scans), "--cache", str(cache_dir)]
             core = {"BENCH_CORE": str(len(running))}
             running.append(
                 (
@@ -206,6 +241,7 @@ def main() -> int:
         for row in json.loads(out.strip().splitlines()[-1]):
             rows.append(row)
             _line(console, row)
+    shutil.rmtree(cache_dir, ignore_errors=True)
     _table(console, rows, args.rbpf_scans)
     if args.json:
         args.json.write_text(json.dumps(rows, indent=1))
@@ -225,7 +261,8 @@ def _line(console: Console, row: dict[str, Any]) -> None:
 
 def _table(console: Console, rows: list[dict[str, Any]], rbpf_scans: int) -> None:
     table = Table(
-        title=f"SLAM on the real CARMEN logs (one core; rbpf on the first {rbpf_scans} scans)"
+        title="SLAM on the real CARMEN logs (CPU time on one core; rbpf on "
+        + (f"the first {rbpf_scans} scans)" if rbpf_scans else "whole logs)")
     )
     for c in (
         "log",

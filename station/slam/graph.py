@@ -96,14 +96,21 @@ class PoseGraph:
         self.values.insert(0, gtsam.Pose2(*first))
         self.n = 1
         self.loops: list[tuple[LoopClosure, int]] = []  # closure, its factor's index
+        # the estimates as an array, kept in step: the closure search reads them at every
+        # keyframe, and reading n poses out of GTSAM each time is O(n^2) over a log
+        self._est = np.zeros((64, 3))
+        self._est[0] = first
 
     def add_odometry(self, step: Pose, inflate: float = 1.0) -> None:
         k = self.n
         self.graph.add(
             gtsam.BetweenFactorPose2(k - 1, k, gtsam.Pose2(*step), _noise(step, inflate))
         )
-        prev = self.values.atPose2(k - 1)
-        self.values.insert(k, prev.compose(gtsam.Pose2(*step)))
+        new = self.values.atPose2(k - 1).compose(gtsam.Pose2(*step))
+        self.values.insert(k, new)
+        if k == len(self._est):
+            self._est = np.vstack((self._est, np.zeros_like(self._est)))
+        self._est[k] = (new.x(), new.y(), new.theta())
         self.n += 1
 
     def add_loop(self, c: LoopClosure) -> None:
@@ -114,13 +121,15 @@ class PoseGraph:
         params = gtsam.LevenbergMarquardtParams()
         params.setMaxIterations(iterations)
         self.values = gtsam.LevenbergMarquardtOptimizer(self.graph, self.values, params).optimize()
+        self._est[: self.n] = [self.pose(k) for k in range(self.n)]
 
     def pose(self, k: int) -> Pose:
         p = self.values.atPose2(k)
         return (p.x(), p.y(), p.theta())
 
     def poses(self) -> FloatArray:
-        return np.array([self.pose(k) for k in range(self.n)], dtype=np.float64)
+        """The current estimates (a view: valid until the next change)."""
+        return self._est[: self.n]
 
     def reject_outliers(self) -> int:
         """Drop accepted closures the optimum still disagrees with; how many were dropped."""
@@ -145,6 +154,7 @@ class GraphParams:
     submap: int = 5  # keyframes either side of the candidate in its submap
     every: int = 1  # try loop closures at every n-th keyframe
     cooldown: int = 5  # keyframes after an accepted closure before the next try
+    retry: int = 2  # keyframes after a failed try before the next (each try costs a search)
 
 
 def graph_slam(
@@ -167,17 +177,19 @@ def graph_slam(
     g = PoseGraph(tuple(front[0]))
     closures: list[LoopClosure] = []
     candidates = 0
-    last_loop = -(10**9)
+    last_loop = last_try = -(10**9)
     bad = np.concatenate(([False], np.asarray(flagged, dtype=bool)))
     for n in range(1, len(keys)):
         a, b = keys[n - 1], keys[n]
         step = relative(tuple(front[a]), tuple(front[b]))
         g.add_odometry(step, inflate=10.0 if bad[a + 1 : b + 1].any() else 1.0)
-        if n % params.every == 0 and n - last_loop >= params.cooldown:
+        ready = n - last_loop >= params.cooldown and n - last_try >= params.retry
+        if n % params.every == 0 and ready:
             found = _find_loop(g, n, keys, points, params)
             if found is not None:
                 candidates += 1
                 closures.append(found)
+                last_try = n
             if found is not None and found.accepted:
                 g.add_loop(found)
                 g.optimise(10)
@@ -190,7 +202,7 @@ def graph_slam(
     g.optimise()
     if g.reject_outliers():
         g.optimise()
-    return GraphResult(keys, g.poses(), closures, candidates)
+    return GraphResult(keys, g.poses().copy(), closures, candidates)
 
 
 def _find_loop(
