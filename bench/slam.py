@@ -212,35 +212,38 @@ def main() -> int:
     # rbpf last: its child reuses the front end the graph's child left in the cache
     todo = [(log, m) for m in sorted(methods, key=lambda m: m == "rbpf") for log in logs]
     cache_dir = Path(tempfile.mkdtemp(prefix="slam-bench-"))
-    running: list[tuple[Path, str, subprocess.Popen[str]]] = []
-    # scans/s is CPU time (process_time), so children sharing the machine do not skew it
+    running: list[tuple[Path, str, subprocess.Popen[bytes], Path]] = []
+    started = 0
+    # scans/s is CPU time (process_time), so children sharing the machine do not skew it;
+    # the first child to finish frees its slot (a long log does not hold the others up)
     while todo or running:
         while todo and len(running) < max(args.jobs, 1):
             log, m = todo.pop(0)
             cmd = [sys.executable, __file__, "--one", str(log), m]
             cmd += ["--rbpf-scans", str(args.rbpf_scans), "--cache", str(cache_dir)]
-            core = {"BENCH_CORE": str(len(running))}
-            running.append(
-                (
-                    log,
-                    m,
-                    subprocess.Popen(
-                        cmd,
-                        stdout=subprocess.PIPE,
-                        stderr=subprocess.PIPE,
-                        text=True,
-                        env=env | core,
-                    ),
-                )
-            )
-        log, m, proc = running.pop(0)
-        out, err = proc.communicate()
-        if proc.returncode != 0:
-            console.print(f"[red]{log.name} {m} failed:[/red] {err.strip().splitlines()[-1:]}")
+            core = {"BENCH_CORE": str(started)}
+            out_path = cache_dir / f"out-{started}.txt"
+            with out_path.open("wb") as out_f:  # a file, not a pipe: nothing blocks a child
+                proc = subprocess.Popen(cmd, stdout=out_f, stderr=subprocess.STDOUT, env=env | core)
+            running.append((log, m, proc, out_path))
+            started += 1
+        done = [r for r in running if r[2].poll() is not None]
+        if not done:
+            time.sleep(0.5)
             continue
-        for row in json.loads(out.strip().splitlines()[-1]):
-            rows.append(row)
-            _line(console, row)
+        for log, m, proc, out_path in done:
+            running.remove((log, m, proc, out_path))
+            text = out_path.read_text(errors="replace").strip().splitlines()
+            if proc.returncode != 0 or not text:
+                console.print(f"[red]{log.name} {m} failed:[/red] {text[-1:]}")
+                continue
+            for row in json.loads(text[-1]):
+                rows.append(row)
+                _line(console, row)
+            if args.json:  # as the rows come: a run cut short keeps what it has
+                args.json.write_text(json.dumps(rows, indent=1))
+    order = {m: k for k, m in enumerate(("front", *METHODS))}
+    rows.sort(key=lambda r: (str(r["log"]), order.get(str(r["method"]), 99)))
     shutil.rmtree(cache_dir, ignore_errors=True)
     _table(console, rows, args.rbpf_scans)
     if args.json:
