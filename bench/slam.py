@@ -111,9 +111,9 @@ def one(
     """Rows for ``method`` on one log; ``graph`` also gives the front end's row (it runs it)."""
     from station.slam.run import run_slam
 
-    log = read_carmen(log_path)
-    scans = log.scans[:rbpf_scans] if method == "rbpf" and rbpf_scans > 0 else log.scans
-    t = scan_times_ns(scans)
+    scans, t, ref = _load(log_path)
+    if method == "rbpf" and rbpf_scans > 0:
+        scans, t, ref = scans[:rbpf_scans], t[:rbpf_scans], ref[:rbpf_scans]
     runs: list[tuple[str, np.ndarray, float, dict[str, object]]] = []
     cache = None if cache_dir is None else cache_dir / f"{log_path.name}.{len(scans)}.npz"
     t0 = time.process_time()
@@ -137,19 +137,62 @@ def one(
                 extra |= {"neff_min": min(r.neff, default=0), "resamples": r.resamples}
                 extra["map_mb"] = r.map_bytes / 1e6
             runs.append((method, est, time.process_time() - t0, extra))
-    return [_row(log_path, scans, t, m, est, secs, extra) for m, est, secs, extra in runs]
+    return [_row(log_path, scans, t, ref, m, est, secs, extra) for m, est, secs, extra in runs]
+
+
+def _load(path: Path) -> tuple[list[Scan2D], np.ndarray, np.ndarray]:
+    """Scans, their times and the reference poses: a log's corrected poses, a session's truth."""
+    if path.is_dir():  # a simulated session: the simulation's truth at the scans' times
+        from shared.session import SessionReader
+        from station.lidar.scans import poses_at, session_scans
+
+        scans = session_scans(path)
+        truth = SessionReader(path).sim_truth()
+        assert truth is not None, path
+        t = np.array([s.t_ns for s in scans], dtype=np.int64)
+        ref = poses_at(Trajectory(truth.t_ns, truth.x, truth.y, truth.theta), t)
+        keep = np.flatnonzero(np.isfinite(ref).all(axis=1))
+        return [scans[int(i)] for i in keep], t[keep], ref[keep]
+    scans = read_carmen(path).scans
+    return scans, scan_times_ns(scans), np.array([s.pose for s in scans])
+
+
+def sim_session(folder: Path, minutes: float) -> Path:
+    """A simulated session of laps round the map-made floor (station.slam.floor), no camera.
+
+    The simulator's track slip is off: the laps are driven open loop and would
+    otherwise wander through the walls; the LiDAR (360 beams, 1 cm noise) is as usual.
+    """
+    from station.slam.floor import CORNERS, lap_script, write_floor
+
+    world = write_floor(folder)
+    x, y = CORNERS[0]
+    cfg = folder / "floor.toml"
+    cfg.write_text(
+        '[devices.camera]\nbackend = "none"\n'
+        f'[sim.lidar]\nworld_map = "{world}"\n'
+        "[sim.robot]\nicr_base = 1.0\nicr_per_rad_s = 0.0\nlongitudinal_slip = 0.0\n"
+        f"slip_noise = 0.0\nstart_pose = [{x}, {y}, 0.0]\n"
+    )
+    script = folder / "laps.toml"
+    script.write_text(lap_script(minutes * 60))
+    out = folder / f"sim-floor-{minutes:g}min"
+    cmd = [sys.executable, "-m", "robot.cli", "simulate", "--duration", f"{minutes * 60:g}"]
+    cmd += ["--no-camera", "--config", str(cfg), "--drive-script", str(script), "--out", str(out)]
+    subprocess.run([*cmd, "-q"], check=True, env={**os.environ, "PYTHONPATH": str(REPO)})
+    return out
 
 
 def _row(
     log_path: Path,
     scans: list[Scan2D],
     t: np.ndarray,
+    ref: np.ndarray,
     method: str,
     est: np.ndarray,
     secs: float,
     extra: dict[str, object],
 ) -> dict[str, object]:
-    ref = np.array([s.pose for s in scans])
     et, er = [], []
     for k in range(1, len(ref)):
         d = relative(
@@ -166,7 +209,7 @@ def _row(
     est_grid = OccupancyGrid.from_scans(scans, poses, extent=ref_grid.extent)
     a_in_b, b_in_a = map_agreement(est_grid, ref_grid)
     return {
-        "log": log_path.name.split("-corrected")[0],
+        "log": log_path.name.split("-corrected")[0].removesuffix(".log.gz"),
         "method": method,
         "scans": len(scans),
         "med_cm": 100 * float(np.median(et)),
@@ -188,6 +231,10 @@ def main() -> int:
     ap.add_argument("--methods", default=",".join(METHODS))
     ap.add_argument("--rbpf-scans", type=int, default=0, help="rbpf on the first N (0: all)")
     ap.add_argument("--cache", type=Path, help=argparse.SUPPRESS)
+    ap.add_argument(
+        "--sim-minutes", type=float, default=20.0, help="the simulated session's length (0: none)"
+    )
+    ap.add_argument("--no-logs", action="store_true", help="only the simulated session")
     ap.add_argument("--one", nargs=2, metavar=("LOG", "METHOD"), help=argparse.SUPPRESS)
     ap.add_argument("--json", type=Path, help="also write the rows here")
     ap.add_argument("--jobs", type=int, default=1, help="children at once (each on one core)")
@@ -205,6 +252,8 @@ def main() -> int:
     logs = sorted(
         p for p in CARMEN.glob("*.log.gz") if not names or p.name.split("-corr")[0] in names
     )
+    if args.no_logs:
+        logs = []
     methods = [m for m in args.methods.split(",") if m]
     console = Console(width=160)
     rows: list[dict[str, object]] = []
@@ -212,6 +261,14 @@ def main() -> int:
     # rbpf last: its child reuses the front end the graph's child left in the cache
     todo = [(log, m) for m in sorted(methods, key=lambda m: m == "rbpf") for log in logs]
     cache_dir = Path(tempfile.mkdtemp(prefix="slam-bench-"))
+    if args.sim_minutes > 0:
+        console.print(f"simulating {args.sim_minutes:g} min of laps round a map-made floor ...")
+        sim = sim_session(cache_dir, args.sim_minutes)
+        todo = (
+            [(sim, m) for m in methods if m != "rbpf"]
+            + todo
+            + [(sim, "rbpf")] * ("rbpf" in methods)
+        )
     running: list[tuple[Path, str, subprocess.Popen[bytes], Path]] = []
     started = 0
     # scans/s is CPU time (process_time), so children sharing the machine do not skew it;

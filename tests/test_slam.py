@@ -14,9 +14,10 @@ import pytest
 from shared.occupancy_map import raycast_occupied
 from shared.trajectory import Trajectory
 from station.lidar.carmen import monotonic_times, read_carmen, scan_times_ns
-from station.lidar.grid import OccupancyGrid, load_map_server, save_map_server
+from station.lidar.grid import OccupancyGrid, load_map_server
 from station.lidar.odometry import icp_odometry, relative
 from station.lidar.scans import Scan2D
+from station.slam.floor import write_floor
 from station.slam.graph import LoopClosure, graph_slam
 from station.slam.run import run_slam
 
@@ -89,24 +90,7 @@ def test_backward_stamps_are_fixed_and_the_rest_kept(tmp_path: Path) -> None:
 
 def _floor(tmp_path: Path) -> OccupancyGrid:
     """A 20 m x 12 m floor (a loop of corridors round a block of rooms) as a map_server map."""
-    res = 0.05
-    occ = np.zeros((int(12 / res), int(20 / res)), bool)
-
-    def box(x0: float, y0: float, x1: float, y1: float) -> None:
-        occ[int(y0 / res) : int(y1 / res) + 1, int(x0 / res) : int(x1 / res) + 1] = True
-
-    walls = [(0, 0, 20, 0.1), (0, 11.9, 20, 12), (0, 0, 0.1, 12), (19.9, 0, 20, 12)]
-    walls += [(3, 3, 17, 3.1), (3, 8.9, 17, 9), (3, 3, 3.1, 9), (16.9, 3, 17, 9)]
-    walls += [(8, 3, 8.1, 9), (12, 3, 12.1, 9)]  # rooms inside the block
-    for x in (5.0, 10.0, 14.5):  # pillars and doors' jambs: features along the corridors
-        walls += [(x, 0.1, x + 0.2, 0.6), (x, 11.4, x + 0.2, 11.9)]
-    for y in (5.0, 7.5):
-        walls += [(0.1, y, 0.6, y + 0.2), (19.4, y, 19.9, y + 0.2)]
-    for w in walls:
-        box(*w)
-    lo = np.where(occ, 4.0, -4.0)
-    save_map_server(OccupancyGrid(res, (0.0, 0.0), lo), tmp_path, "floor")
-    return load_map_server(tmp_path / "floor.yaml")
+    return load_map_server(write_floor(tmp_path))
 
 
 def _loop_path() -> np.ndarray:
