@@ -2,7 +2,7 @@
 
 For each log in ``../shared/data/carmen/`` and each of: the robust front end
 alone (``front``), graph SLAM (``graph``), the particle filter (``rbpf``,
-30 particles, on the first ``--rbpf-scans`` scans: it is far slower) and
+30 particles, on whole logs or the first ``--rbpf-scans``) and
 KISS-ICP as the front-end baseline (scans stacked in three layers, z = -0.5,
 0, 0.5 m, so its 3-D registration is constrained; no guess, as ours):
 
@@ -20,7 +20,7 @@ and peak memory are its own. Goals (issue 14): front end median <= 2 cm and
 <= 30 cm; graph >= 20 scans/s, rbpf >= 5 scans/s.
 
     python bench/slam.py [--logs aces,seattle] [--methods front,graph,rbpf,kiss]
-                         [--rbpf-scans 120]
+                         [--rbpf-scans N] [--jobs N]
 """
 
 from __future__ import annotations
@@ -34,8 +34,10 @@ import argparse  # noqa: E402
 import json  # noqa: E402
 import math  # noqa: E402
 import resource  # noqa: E402
+import shutil  # noqa: E402
 import subprocess  # noqa: E402
 import sys  # noqa: E402
+import tempfile  # noqa: E402
 import time  # noqa: E402
 from pathlib import Path  # noqa: E402
 from typing import Any  # noqa: E402
@@ -76,21 +78,51 @@ def kiss_poses(scans: list[Scan2D]) -> np.ndarray:
     return np.array(out)
 
 
-def one(log_path: Path, method: str, rbpf_scans: int) -> list[dict[str, object]]:
-    """Rows for ``method`` on one log; ``graph`` also gives the front end's row (it runs it)."""
-    from station.slam.run import front_end, run_slam
+def _front(
+    scans: list[Scan2D], t: np.ndarray, cache: Path | None
+) -> tuple[tuple[Trajectory, list[bool], int], float]:
+    """The front end's result and its CPU time, from ``cache`` when an earlier child left it.
 
-    log = read_carmen(log_path)
-    scans = log.scans[:rbpf_scans] if method == "rbpf" else log.scans
-    t = scan_times_ns(scans)
+    The graph's child runs the front end first and leaves it there; the rbpf's
+    child of the same log (and scans) reuses it, and counts its CPU time as its own.
+    """
+    from station.slam.run import front_end
+
+    if cache is not None and cache.exists():
+        z = np.load(cache)
+        tr = Trajectory(z["t"], z["x"], z["y"], z["th"])
+        return (tr, [bool(v) for v in z["flagged"]], int(z["searched"])), float(z["cpu"])
     t0 = time.process_time()
+    fe = front_end(scans, t, None)
+    cpu = time.process_time() - t0
+    if cache is not None:
+        tr = fe[0]
+        tmp = cache.with_suffix(".part.npz")
+        np.savez(
+            tmp, t=tr.t_ns, x=tr.x, y=tr.y, th=tr.theta, flagged=fe[1], searched=fe[2], cpu=cpu
+        )
+        tmp.replace(cache)
+    return fe, cpu
+
+
+def one(
+    log_path: Path, method: str, rbpf_scans: int, cache_dir: Path | None = None
+) -> list[dict[str, object]]:
+    """Rows for ``method`` on one log; ``graph`` also gives the front end's row (it runs it)."""
+    from station.slam.run import run_slam
+
+    scans, t, ref = _load(log_path)
+    if method == "rbpf" and rbpf_scans > 0:
+        scans, t, ref = scans[:rbpf_scans], t[:rbpf_scans], ref[:rbpf_scans]
     runs: list[tuple[str, np.ndarray, float, dict[str, object]]] = []
+    cache = None if cache_dir is None else cache_dir / f"{log_path.name}.{len(scans)}.npz"
+    t0 = time.process_time()
     if method == "kiss":
         est = kiss_poses(scans)
         runs.append(("kiss", est, time.process_time() - t0, {}))
     else:
-        fe = front_end(scans, t, None)
-        t_front = time.process_time() - t0
+        fe, t_front = _front(scans, t, cache)
+        t0 = time.process_time() - t_front  # the front end's CPU time counts for the method
         tr = fe[0]
         fest = np.column_stack((tr.x, tr.y, tr.theta))
         if method in ("front", "graph"):
@@ -105,19 +137,62 @@ def one(log_path: Path, method: str, rbpf_scans: int) -> list[dict[str, object]]
                 extra |= {"neff_min": min(r.neff, default=0), "resamples": r.resamples}
                 extra["map_mb"] = r.map_bytes / 1e6
             runs.append((method, est, time.process_time() - t0, extra))
-    return [_row(log_path, scans, t, m, est, secs, extra) for m, est, secs, extra in runs]
+    return [_row(log_path, scans, t, ref, m, est, secs, extra) for m, est, secs, extra in runs]
+
+
+def _load(path: Path) -> tuple[list[Scan2D], np.ndarray, np.ndarray]:
+    """Scans, their times and the reference poses: a log's corrected poses, a session's truth."""
+    if path.is_dir():  # a simulated session: the simulation's truth at the scans' times
+        from shared.session import SessionReader
+        from station.lidar.scans import poses_at, session_scans
+
+        scans = session_scans(path)
+        truth = SessionReader(path).sim_truth()
+        assert truth is not None, path
+        t = np.array([s.t_ns for s in scans], dtype=np.int64)
+        ref = poses_at(Trajectory(truth.t_ns, truth.x, truth.y, truth.theta), t)
+        keep = np.flatnonzero(np.isfinite(ref).all(axis=1))
+        return [scans[int(i)] for i in keep], t[keep], ref[keep]
+    scans = read_carmen(path).scans
+    return scans, scan_times_ns(scans), np.array([s.pose for s in scans])
+
+
+def sim_session(folder: Path, minutes: float) -> Path:
+    """A simulated session of laps round the map-made floor (station.slam.floor), no camera.
+
+    The simulator's track slip is off: the laps are driven open loop and would
+    otherwise wander through the walls; the LiDAR (360 beams, 1 cm noise) is as usual.
+    """
+    from station.slam.floor import CORNERS, lap_script, write_floor
+
+    world = write_floor(folder)
+    x, y = CORNERS[0]
+    cfg = folder / "floor.toml"
+    cfg.write_text(
+        '[devices.camera]\nbackend = "none"\n'
+        f'[sim.lidar]\nworld_map = "{world}"\n'
+        "[sim.robot]\nicr_base = 1.0\nicr_per_rad_s = 0.0\nlongitudinal_slip = 0.0\n"
+        f"slip_noise = 0.0\nstart_pose = [{x}, {y}, 0.0]\n"
+    )
+    script = folder / "laps.toml"
+    script.write_text(lap_script(minutes * 60))
+    out = folder / f"sim-floor-{minutes:g}min"
+    cmd = [sys.executable, "-m", "robot.cli", "simulate", "--duration", f"{minutes * 60:g}"]
+    cmd += ["--no-camera", "--config", str(cfg), "--drive-script", str(script), "--out", str(out)]
+    subprocess.run([*cmd, "-q"], check=True, env={**os.environ, "PYTHONPATH": str(REPO)})
+    return out
 
 
 def _row(
     log_path: Path,
     scans: list[Scan2D],
     t: np.ndarray,
+    ref: np.ndarray,
     method: str,
     est: np.ndarray,
     secs: float,
     extra: dict[str, object],
 ) -> dict[str, object]:
-    ref = np.array([s.pose for s in scans])
     et, er = [], []
     for k in range(1, len(ref)):
         d = relative(
@@ -134,7 +209,7 @@ def _row(
     est_grid = OccupancyGrid.from_scans(scans, poses, extent=ref_grid.extent)
     a_in_b, b_in_a = map_agreement(est_grid, ref_grid)
     return {
-        "log": log_path.name.split("-corrected")[0],
+        "log": log_path.name.split("-corrected")[0].removesuffix(".log.gz"),
         "method": method,
         "scans": len(scans),
         "med_cm": 100 * float(np.median(et)),
@@ -154,7 +229,12 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--logs", default="", help="comma-separated log names (default: all)")
     ap.add_argument("--methods", default=",".join(METHODS))
-    ap.add_argument("--rbpf-scans", type=int, default=120)
+    ap.add_argument("--rbpf-scans", type=int, default=0, help="rbpf on the first N (0: all)")
+    ap.add_argument("--cache", type=Path, help=argparse.SUPPRESS)
+    ap.add_argument(
+        "--sim-minutes", type=float, default=20.0, help="the simulated session's length (0: none)"
+    )
+    ap.add_argument("--no-logs", action="store_true", help="only the simulated session")
     ap.add_argument("--one", nargs=2, metavar=("LOG", "METHOD"), help=argparse.SUPPRESS)
     ap.add_argument("--json", type=Path, help="also write the rows here")
     ap.add_argument("--jobs", type=int, default=1, help="children at once (each on one core)")
@@ -163,7 +243,7 @@ def main() -> int:
         if hasattr(os, "sched_setaffinity"):
             cores = sorted(os.sched_getaffinity(0))
             os.sched_setaffinity(0, {cores[int(os.environ.get("BENCH_CORE", "0")) % len(cores)]})
-        print(json.dumps(one(Path(args.one[0]), args.one[1], args.rbpf_scans)))
+        print(json.dumps(one(Path(args.one[0]), args.one[1], args.rbpf_scans, args.cache)))
         return 0
     if not CARMEN.is_dir():
         print(f"no logs: {CARMEN} is missing (see its README)")
@@ -172,40 +252,56 @@ def main() -> int:
     logs = sorted(
         p for p in CARMEN.glob("*.log.gz") if not names or p.name.split("-corr")[0] in names
     )
+    if args.no_logs:
+        logs = []
     methods = [m for m in args.methods.split(",") if m]
     console = Console(width=160)
     rows: list[dict[str, object]] = []
     env = {**os.environ, "PYTHONPATH": str(REPO)}
-    todo = [(log, m) for log in logs for m in methods]
-    running: list[tuple[Path, str, subprocess.Popen[str]]] = []
-    # scans/s is CPU time (process_time), so children sharing the machine do not skew it
+    # rbpf last: its child reuses the front end the graph's child left in the cache
+    todo = [(log, m) for m in sorted(methods, key=lambda m: m == "rbpf") for log in logs]
+    cache_dir = Path(tempfile.mkdtemp(prefix="slam-bench-"))
+    if args.sim_minutes > 0:
+        console.print(f"simulating {args.sim_minutes:g} min of laps round a map-made floor ...")
+        sim = sim_session(cache_dir, args.sim_minutes)
+        todo = (
+            [(sim, m) for m in methods if m != "rbpf"]
+            + todo
+            + [(sim, "rbpf")] * ("rbpf" in methods)
+        )
+    running: list[tuple[Path, str, subprocess.Popen[bytes], Path]] = []
+    started = 0
+    # scans/s is CPU time (process_time), so children sharing the machine do not skew it;
+    # the first child to finish frees its slot (a long log does not hold the others up)
     while todo or running:
         while todo and len(running) < max(args.jobs, 1):
             log, m = todo.pop(0)
             cmd = [sys.executable, __file__, "--one", str(log), m]
-            cmd += ["--rbpf-scans", str(args.rbpf_scans)]
-            core = {"BENCH_CORE": str(len(running))}
-            running.append(
-                (
-                    log,
-                    m,
-                    subprocess.Popen(
-                        cmd,
-                        stdout=subprocess.PIPE,
-                        stderr=subprocess.PIPE,
-                        text=True,
-                        env=env | core,
-                    ),
-                )
-            )
-        log, m, proc = running.pop(0)
-        out, err = proc.communicate()
-        if proc.returncode != 0:
-            console.print(f"[red]{log.name} {m} failed:[/red] {err.strip().splitlines()[-1:]}")
+            cmd += ["--rbpf-scans", str(args.rbpf_scans), "--cache", str(cache_dir)]
+            core = {"BENCH_CORE": str(started)}
+            out_path = cache_dir / f"out-{started}.txt"
+            with out_path.open("wb") as out_f:  # a file, not a pipe: nothing blocks a child
+                proc = subprocess.Popen(cmd, stdout=out_f, stderr=subprocess.STDOUT, env=env | core)
+            running.append((log, m, proc, out_path))
+            started += 1
+        done = [r for r in running if r[2].poll() is not None]
+        if not done:
+            time.sleep(0.5)
             continue
-        for row in json.loads(out.strip().splitlines()[-1]):
-            rows.append(row)
-            _line(console, row)
+        for log, m, proc, out_path in done:
+            running.remove((log, m, proc, out_path))
+            text = out_path.read_text(errors="replace").strip().splitlines()
+            if proc.returncode != 0 or not text:
+                console.print(f"[red]{log.name} {m} failed:[/red] {text[-1:]}")
+                continue
+            for row in json.loads(text[-1]):
+                rows.append(row)
+                _line(console, row)
+            if args.json:  # as the rows come: a run cut short keeps what it has
+                args.json.write_text(json.dumps(rows, indent=1))
+    order = {m: k for k, m in enumerate(("front", *METHODS))}
+    rows.sort(key=lambda r: (str(r["log"]), order.get(str(r["method"]), 99)))
+    shutil.rmtree(cache_dir, ignore_errors=True)
     _table(console, rows, args.rbpf_scans)
     if args.json:
         args.json.write_text(json.dumps(rows, indent=1))
@@ -225,7 +321,8 @@ def _line(console: Console, row: dict[str, Any]) -> None:
 
 def _table(console: Console, rows: list[dict[str, Any]], rbpf_scans: int) -> None:
     table = Table(
-        title=f"SLAM on the real CARMEN logs (one core; rbpf on the first {rbpf_scans} scans)"
+        title="SLAM on the real CARMEN logs (CPU time on one core; rbpf on "
+        + (f"the first {rbpf_scans} scans)" if rbpf_scans else "whole logs)")
     )
     for c in (
         "log",
