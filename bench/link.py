@@ -87,8 +87,16 @@ def run(*args: str) -> subprocess.CompletedProcess[str]:
 class Robot(Robotd):
     """robotd on loopback with fresh keys (kept in --workdir), and a station config for it."""
 
-    def __init__(self, root: Path, *, insecure: bool = False) -> None:
-        super().__init__(root, station_settings="timeout_s = 30\n", insecure=insecure, log_mode="a")
+    def __init__(
+        self, root: Path, *, insecure: bool = False, ready_timeout_s: float = 60.0
+    ) -> None:
+        super().__init__(
+            root,
+            station_settings="timeout_s = 30\n",
+            insecure=insecure,
+            log_mode="a",
+            ready_timeout_s=ready_timeout_s,
+        )
 
     def cpu_s(self) -> float:
         """robotd's CPU time so far, all threads (the ZeroMQ I/O thread that encrypts too)."""
