@@ -349,16 +349,16 @@ def test_fake_robot_nested_and_oversized_replies(tmp_path: Path) -> None:
 class HangUpRobot(FakeRobot):
     """Reads the first request, then closes its socket (a robot that dies mid-request)."""
 
-    def _run(self) -> None:
-        while not self._stop and not self.sock.poll(50):
+    def _serve(self) -> None:
+        while not self._stop.is_set() and not self.sock.poll(50):
             pass
         self.sock.close(0)
-        while not self._stop:
-            time.sleep(0.05)
+        self._stop.wait()
 
     def close(self) -> None:
-        self._stop = True
-        self.thread.join()
+        self._stop.set()
+        self._thread.join()
+        self.sock.close(0)  # closing twice is harmless; the context cannot end with it open
         self.ctx.term()
 
 
