@@ -15,12 +15,7 @@ from typing import TYPE_CHECKING, Any
 
 from shared import __version__
 from station.commands import camera, drive, inspect, keys, live, odometry, pull, session, survey
-
-# the link helpers' old home: command modules written before the split import them from here
-from station.commands.common import add_keys_dir as add_keys_dir
-from station.commands.common import add_link_args as add_link_args
-from station.commands.common import connect as connect
-from station.commands.common import station_config as station_config
+from station.commands.common import add_link_args
 
 if TYPE_CHECKING:
     from shared.log_index import LogDamage
