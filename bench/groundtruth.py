@@ -20,10 +20,16 @@ Throughput: frames per second of the per-frame stage (JPEG decode included) on
 The sigma factors of station/groundtruth/track.py (XY_MAP, XY_PARALLAX, TH_PX)
 are fitted on one seed's cameras and reported on another's (held out):
 
-    python bench/groundtruth.py --seed 7 --dump seed7.npz   # the cameras to fit on
-    python bench/groundtruth.py --fit-sigma seed7.npz        # prints the factors
+    python bench/groundtruth.py --seed 7 --dump seed7.npz --ours-only  # cameras to fit on
+    python bench/groundtruth.py --seed 3 --dump seed3.npz --ours-only
+    python bench/groundtruth.py --fit-sigma seed7.npz seed3.npz  # prints the factors
     python bench/groundtruth.py [--cameras 10] [--frames 200] [--seed 11]  # held out
     python bench/groundtruth.py --coverage seed11.npz  # its 2σ shares, factors as now
+
+Throughput alone (a minute; run it when the machine is quiet), beside JPEG decode
+alone in the same run:
+
+    python bench/groundtruth.py --throughput [--frames 400]
 """
 
 from __future__ import annotations
@@ -62,7 +68,7 @@ from station.groundtruth.pipeline import (  # noqa: E402
 )
 from station.groundtruth.sources import ImageFolderFrames  # noqa: E402
 from station.groundtruth.track import (  # noqa: E402
-    FIT_SEED,
+    FIT_SEEDS,
     TH_PX,
     XY_MAP,
     XY_PARALLAX,
@@ -106,7 +112,7 @@ def _components(tr: Track, cal: object, survey: object, poses: F) -> dict[str, F
     """Per frame, the true errors and the parts sigma_xy and sigma_theta are made of."""
     h = survey.robot_marker.height  # type: ignore[attr-defined]
     m = cal.mapping  # type: ignore[attr-defined]
-    r = np.hypot(tr.x - m.camera_xy[0], tr.y - m.camera_xy[1])
+    off = np.c_[tr.x - m.camera_xy[0], tr.y - m.camera_xy[1]]
     pixel_m = (m.camera_height - h) / float(cal.intrinsics.K[0, 0])  # type: ignore[attr-defined]
     n = len(tr.x)
     return {
@@ -114,7 +120,7 @@ def _components(tr: Track, cal: object, survey: object, poses: F) -> dict[str, F
         "h": np.abs(np.remainder(tr.theta - poses[:, 2] + math.pi, 2 * math.pi) - math.pi),
         "detected": np.array([s == "detected" for s in tr.status]),
         "map": np.full(n, cal.cv.rmse),  # type: ignore[attr-defined]
-        "parallax": cal.camera_fit.parallax_sigma(r, h),  # type: ignore[attr-defined]
+        "parallax": cal.camera_fit.parallax_sigma(np.nan_to_num(off), h),  # type: ignore[attr-defined]
         "theta": np.full(n, pixel_m / (survey.robot_marker.size / math.sqrt(2))),  # type: ignore[attr-defined]
     }
 
@@ -128,26 +134,34 @@ def _coverage(c: dict[str, F], xy_map: float, xy_par: float, th_px: float) -> tu
     )
 
 
-def _load(dump: Path) -> tuple[int, dict[str, dict[str, F]]]:
-    z = np.load(dump)
-    modes = sorted({k.split("_")[0] for k in z.files} - {"seed"})
-    comps = {m: {k.split("_", 1)[1]: z[k] for k in z.files if k.startswith(m + "_")} for m in modes}
-    return int(z["seed_seed"][0]), comps
+def _load(dumps: list[Path]) -> tuple[list[int], dict[str, dict[str, F]]]:
+    """The seeds and, per mode, each part's per-frame values over all the dumps."""
+    seeds, comps = [], {}
+    for dump in dumps:
+        z = np.load(dump)
+        seeds.append(int(z["seed_seed"][0]))
+        for m in sorted({k.split("_")[0] for k in z.files} - {"seed"}):
+            for k in z.files:
+                if k.startswith(m + "_"):
+                    part = comps.setdefault(m, {}).setdefault(k.split("_", 1)[1], [])
+                    part.append(z[k])
+    joined = {m: {k: np.concatenate(v) for k, v in c.items()} for m, c in comps.items()}
+    return seeds, joined
 
 
-def coverage_of(dump: Path, console: Console) -> None:
-    """The 2-sigma shares on a --dump file with the factors now in track.py."""
-    seed, comps = _load(dump)
-    held = "held out" if seed != FIT_SEED else "NOT held out: the seed fitted on"
-    console.print(f"{dump} (seed {seed}, {held}; factors fitted on seed {FIT_SEED}):")
+def coverage_of(dumps: list[Path], console: Console) -> None:
+    """The 2-sigma shares on --dump files with the factors now in track.py."""
+    seeds, comps = _load(dumps)
+    held = "NOT held out: fitted on" if set(seeds) & set(FIT_SEEDS) else "held out"
+    console.print(f"seeds {seeds} ({held}; factors fitted on seeds {FIT_SEEDS}):")
     for m, c in comps.items():
         xy, t = _coverage(c, XY_MAP, XY_PARALLAX, TH_PX)
         console.print(f"  ({m}): 2σ xy {xy:.1%}, 2σ θ {t:.1%} of {int(c['detected'].sum())} frames")
 
 
-def fit_sigma(dump: Path, console: Console) -> None:
+def fit_sigma(dumps: list[Path], console: Console) -> None:
     """The sigma factors that bring every mode's 2-sigma share nearest 95 % on these cameras."""
-    seed, comps = _load(dump)
+    seeds, comps = _load(dumps)
     best = (math.inf, 0.0, 0.0)
     as_propagated = (math.inf, 0.0, 1.0)  # the camera fit's covariance taken as it is
     for a in np.arange(0.05, 2.0, 0.025):
@@ -166,7 +180,7 @@ def fit_sigma(dump: Path, console: Console) -> None:
         ths,
         key=lambda t: max(abs(_coverage(c, 1.0, 1.0, float(t))[1] - 0.95) for c in comps.values()),
     )
-    console.print(f"fitted on {dump} (seed {seed}):")
+    console.print(f"fitted on seeds {seeds} ({len(dumps)} dumps):")
     console.print(f"XY_MAP = {best[1]:.3f}\nXY_PARALLAX = {best[2]:.2f}\nTH_PX = {th:.4f}")
     for m, c in comps.items():
         xy, t = _coverage(c, best[1], best[2], float(th))
@@ -249,8 +263,17 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=11)
     ap.add_argument("--charuco", type=int, default=15, help="ChArUco images per camera")
     ap.add_argument("--dump", type=Path, help="save per-frame errors and sigma parts (.npz)")
-    ap.add_argument("--fit-sigma", type=Path, help="fit the sigma factors on a --dump file")
-    ap.add_argument("--coverage", type=Path, help="2-sigma shares on a --dump file, as now")
+    ap.add_argument(
+        "--fit-sigma", type=Path, nargs="+", help="fit the sigma factors on --dump files"
+    )
+    ap.add_argument(
+        "--coverage", type=Path, nargs="+", help="2-sigma shares on --dump files, as now"
+    )
+    ap.add_argument(
+        "--throughput",
+        action="store_true",
+        help="only the throughput beside decode alone, on one camera's frames",
+    )
     ap.add_argument(
         "--ours-only",
         action="store_true",
@@ -265,6 +288,9 @@ def main() -> None:
         return
     parts: dict[str, list[dict[str, F]]] = {m: [] for m in ("a", "b", "c")}
     work = Path(tempfile.mkdtemp(prefix="bench-gt-"))
+    if args.throughput:
+        throughput_only(work, args.seed, args.frames, console)
+        return
     rng = np.random.default_rng(args.seed)
     modes = ("a", "b", "c", "paper", "oracle")
     results: dict[str, list[dict]] = {m: [] for m in modes}
@@ -278,13 +304,7 @@ def main() -> None:
         src = ImageFolderFrames(folder, None, 10.0)
         dets = detect_all(src, scene.stated, Options(workers=2), None)
         if k == 0 and not args.ours_only:
-            for procs in (1, 2):
-                fps[f"JPEG decode alone (baseline), {procs} process(es)"] = throughput(
-                    folder, scene.stated, len(dets), procs, True
-                )
-                fps[f"ours (decode + detect), {procs} process(es)"] = throughput(
-                    folder, scene.stated, len(dets), procs, False
-                )
+            fps.update(measure_throughput(folder, scene.stated, len(dets)))
         charuco = write_charuco_images(scene.camera, work / f"charuco{k}", count=args.charuco)
         cc = charuco_calibrate(charuco, tangential=True)
         calibrated = Intrinsics(cc.K, cc.dist, 1920, 1080, "calibrated: ChArUco")
@@ -407,13 +427,30 @@ def main() -> None:
     console.print(s)
     console.print(
         f"sigma factors (station/groundtruth/track.py: XY_MAP {XY_MAP}, XY_PARALLAX "
-        f"{XY_PARALLAX}, TH_PX {TH_PX}) were fitted on seed {FIT_SEED}'s cameras: "
+        f"{XY_PARALLAX}, TH_PX {TH_PX}) were fitted on seeds {FIT_SEEDS}' cameras: "
         + (
             f"these (seed {args.seed}) are held out"
-            if args.seed != FIT_SEED
-            else "THIS IS THAT SEED, so the 2σ shares above are not held out"
+            if args.seed not in FIT_SEEDS
+            else "THIS IS ONE OF THEM, so the 2σ shares above are not held out"
         )
     )
+    print_throughput(fps, console)
+    console.print(f"(frames left in {work})")
+
+
+def measure_throughput(folder: Path, survey: object, n: int) -> dict[str, float]:
+    fps: dict[str, float] = {}
+    for procs in (1, 2):
+        fps[f"JPEG decode alone (baseline), {procs} process(es)"] = throughput(
+            folder, survey, n, procs, True
+        )
+        fps[f"ours (decode + detect), {procs} process(es)"] = throughput(
+            folder, survey, n, procs, False
+        )
+    return fps
+
+
+def print_throughput(fps: dict[str, float], console: Console) -> None:
     t2 = Table(title="throughput on 1080p JPEG frames (decode included)")
     t2.add_column("method")
     t2.add_column("frames/s", justify="right")
@@ -426,10 +463,22 @@ def main() -> None:
         alone = fps.get(f"JPEG decode alone (baseline), {procs} process(es)")
         if ours and alone:
             console.print(
-                f"{procs} process(es): ours at {ours / alone:.0%} of decode alone, same run "
-                "(a loaded machine slows both: compare the ratio; 200 fps is 83 % of the 240 "
-                "fps decode this machine does at rest)"
+                f"{procs} process(es): ours {ours:.0f} fps, decode alone {alone:.0f} fps: "
+                f"ratio {ours / alone:.0%}, same run (a loaded machine slows both: compare the "
+                "ratio; 200 fps is 83 % of the 240 fps decode this machine does at rest)"
             )
+
+
+def throughput_only(work: Path, seed: int, frames: int, console: Console) -> None:
+    """One random camera's drive, rendered, then only the per-frame stage timed."""
+    rng = np.random.default_rng(seed)
+    scene = draw_scene(rng)
+    folder = work / "cam0"
+    with console.status(f"rendering {frames} frames"):
+        render_folder(scene, path(frames, 10.0, rng), folder, seed=0)
+    with console.status("timing decode alone and decode + detect, 1 and 2 processes"):
+        fps = measure_throughput(folder, scene.stated, frames)
+    print_throughput(fps, console)
     console.print(f"(frames left in {work})")
 
 

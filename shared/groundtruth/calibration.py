@@ -72,7 +72,7 @@ class Calibration:
     unseen: list[int]  # surveyed markers never detected
     observations: FloorObservations
     camera_fit: CameraFit
-    #: 2 sigma of the robot's height correction at the farthest floor marker from the nadir, m
+    #: 2 sigma of the robot's height correction at the worst floor marker corner, m
     possible_error_m: float
     #: a camera file checked against the arena (None: no file given)
     camera_check: CameraCheck | None = None
@@ -160,6 +160,6 @@ def calibrate(
         intr = fit.intrinsics
         cv = cross_validate({i: g for i, g in groups.items() if i not in flagged}, intr)
     mapping = fit_mapping(groups, sorted(cv.held_out), intr, cv.smoothing)
-    reach = float(np.max(np.linalg.norm(mapping.model_points - mapping.camera_xy, axis=1)))
-    worst = 2.0 * float(fit.parallax_sigma(np.array([reach]), survey.robot_marker.height)[0])
+    offsets = mapping.model_points - mapping.camera_xy
+    worst = 2.0 * float(np.max(fit.parallax_sigma(offsets, survey.robot_marker.height)))
     return Calibration(mapping, cv, intr, flagged, unseen, obs, fit, worst, check, warnings)

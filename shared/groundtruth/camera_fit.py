@@ -63,6 +63,8 @@ class CameraFit:
     height: float  # m, the camera centre above the floor
     height_sigma: float  # m, one sigma
     center_xy_sigma: float  # m, one sigma of the point under the camera
+    #: covariance of the camera centre (x, y, height), m^2
+    center_cov: F64
     focal_sigma: float  # px
     robot_size: float  # m, the robot marker's size as fitted
     mode: str  # which information pinned the camera
@@ -72,15 +74,21 @@ class CameraFit:
     intrinsics_x: F64
     intrinsics_cov: F64
 
-    def parallax_sigma(self, distance_from_nadir: F64, marker_height: float) -> F64:
-        """One sigma of the height correction's error at these distances from the nadir, m.
+    def parallax_sigma(self, offsets: F64, marker_height: float) -> F64:
+        """One sigma (rms length) of the height correction's error at these points, m.
 
-        The correction moves a point by r h / H; an error dH in H moves it by
-        about r h dH / H^2, and an error in the nadir by h / H of that error.
+        ``offsets`` (n, 2): the points' floor positions from the point under the
+        camera. The correction takes a point seen at p to c + (p - c)(H - h) / H,
+        so its error is J d(c, H) with J = [h/H I, (p - c) h / H^2]: propagated
+        through the camera centre's covariance (x, y, H correlated), per point.
         """
         h, H = marker_height, self.height
-        r = np.asarray(distance_from_nadir, dtype=np.float64)
-        out: F64 = np.hypot(r * h * self.height_sigma / H**2, self.center_xy_sigma * h / H)
+        off = np.asarray(offsets, dtype=np.float64).reshape(-1, 2)
+        J = np.zeros((len(off), 2, 3))
+        J[:, 0, 0] = J[:, 1, 1] = h / H
+        J[:, :, 2] = off * h / H**2
+        cov = np.einsum("nij,jk,nlk->nil", J, self.center_cov, J)
+        out: F64 = np.sqrt(np.maximum(cov[:, 0, 0] + cov[:, 1, 1], 0.0))
         return out
 
 
@@ -203,6 +211,30 @@ def _center(rvec: F64, tvec: F64) -> F64:
     return out
 
 
+def _covariance(J: F64, groups: dict[str, F64], prob: _Problem) -> F64:
+    """The parameters' covariance, each data group scaled by its honest scatter.
+
+    The fit weights a group by the median of its absolute residuals (robust to a
+    few bad corners), but the covariance needs their root mean square over the
+    degrees of freedom left: the robot marker's residuals are heavy-tailed
+    (about 1.7x their median-based scale) and each frame's pose, solved inside
+    the residual, takes 3 of its 8. With the median-based scale the thousands
+    of robot corners claimed about three times the information they hold, and
+    the principal point (hence the point under the camera) came out up to 5
+    sigma off.
+    """
+    rows = []
+    dof = {"floor": 14, "robot": 3 * len(prob.robot_px)}  # parameters each group pins
+    for name, g in groups.items():
+        scale = 1.0
+        if name in dof and len(g) > dof[name] + 8:
+            scale = max(1.0, float(np.sqrt(np.sum(g**2) / (len(g) - dof[name]))))
+        rows.append(np.full(len(g), 1.0 / scale))
+    Jw = J * np.concatenate(rows)[:, None]
+    out: F64 = np.linalg.pinv(Jw.T @ Jw)
+    return out
+
+
 def fit_camera(
     floor_obj: F64,
     floor_img: F64,
@@ -268,8 +300,7 @@ def fit_camera(
             if name in g and len(g[name]) > 8:
                 r = g[name] * prob.sigma[name]
                 prob.sigma[name] = max(0.02, 1.4826 * float(np.median(np.abs(r))))
-    J = sol.jac
-    cov = np.linalg.pinv(J.T @ J)
+    cov = _covariance(sol.jac, prob.groups(sol.x), prob)
     K, dist, rv, tv, fitted_size = prob.unpack(sol.x)
     c = _center(rv, tv)
     # the camera centre's sensitivity to the parameters, by finite differences
@@ -303,6 +334,7 @@ def fit_camera(
         height=float(c[2]),
         height_sigma=float(np.sqrt(max(cc[2, 2], 0.0))),
         center_xy_sigma=float(np.sqrt(max(cc[0, 0] + cc[1, 1], 0.0) / 2)),
+        center_cov=cc,
         focal_sigma=0.0 if fixed else float(np.sqrt(max(cov[0, 0], 0.0))),
         robot_size=fitted_size,
         mode=mode,

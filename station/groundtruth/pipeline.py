@@ -136,8 +136,8 @@ def track_segments(
                 continue
             m = est.from_corners(c)
             meas[i] = (m.x, m.y, m.theta, m.rms_m)
-            r = float(np.hypot(m.x - nadir[0], m.y - nadir[1]))
-            extra[i] = float(cal.camera_fit.parallax_sigma(np.array([r]), h)[0])
+            off = np.array([[m.x - nadir[0], m.y - nadir[1]]])
+            extra[i] = float(cal.camera_fit.parallax_sigma(off, h)[0])
     sigma = max(s.calibration.cv.rmse for s in segments)
     half_diag = survey.robot_marker.size / math.sqrt(2.0)
     # metres per pixel at the marker, the coarsest of the segments' cameras

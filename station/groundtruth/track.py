@@ -25,17 +25,17 @@ F64 = npt.NDArray[np.float64]
 RESEED_AFTER = 3
 #: How the pose's error scale follows from its parts (``track``): the map's share of its
 #: held-out residual (held out, a marker is extrapolated to; the robot is mostly between
-#: markers), the share of the camera fit's height-correction sigma (propagated from its
-#: covariance), and the heading's corner noise in pixels (the map moves all four corners
-#: alike). Fitted by ``bench/groundtruth.py --fit-sigma`` on the cameras of --seed 7
-#: (``FIT_SEED``) to bring each mode's share within 2 sigma nearest 95 % there (96.8 %
-#: calibrated, 96.1 % estimated, 93.2 % with a measured height), and reported by the bench
-#: on other seeds' cameras, held out (seed 11: 98.2 %, 98.9 %, 83.5 %: with a measured
-#: height, one camera's error of 1.5 mm is not the height correction's, and no part says so).
-XY_MAP = 0.35
-XY_PARALLAX = 0.80
-TH_PX = 0.055
-FIT_SEED = 7
+#: markers), the share of the height correction's error propagated per frame from the camera
+#: fit's covariance (``CameraFit.parallax_sigma``), and the heading's corner noise in pixels
+#: (the map moves all four corners alike). Fitted by ``bench/groundtruth.py --fit-sigma`` on
+#: the 20 cameras of seeds 7 and 3 (``FIT_SEEDS``) to bring each mode's share within 2 sigma
+#: nearest 95 % there (93.7 % calibrated, 93.2 % estimated, 97.5 % with a measured height;
+#: the covariance taken as propagated, factor 1, would be within 3.4 % of it), and reported
+#: by the bench on other seeds' cameras, held out.
+XY_MAP = 0.30
+XY_PARALLAX = 0.85
+TH_PX = 0.0575
+FIT_SEEDS = (7, 3)
 
 
 @dataclass(frozen=True)
