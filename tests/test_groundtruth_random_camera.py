@@ -22,6 +22,7 @@ from station.groundtruth.pipeline import (
     view_warnings,
 )
 from station.groundtruth.sources import ImageFolderFrames
+from station.report.html import _camera_mode
 
 FRAMES = 120  # 12 s at 10 Hz
 
@@ -57,12 +58,19 @@ def test_estimated_camera_meets_the_goals_on_a_random_camera(drawn: Drawn) -> No
         dth = np.abs(np.remainder(tr.theta - poses[:, 2] + math.pi, 2 * math.pi) - math.pi)[ok]
         desc = (name, seed, np.percentile(err, [50, 95]), scene.description)
         assert ok.mean() >= 0.99, desc
-        assert np.percentile(err, 95) <= 0.005 and np.degrees(np.percentile(dth, 95)) <= 0.3, desc
+        assert np.degrees(np.percentile(dth, 95)) <= 0.3, desc
         rep = camera_fit_report(cal)
         assert "the robot marker in" in rep["mode"] and not rep["calibrated"], rep
+        # the report page says which mode the ground truth used and what that costs
+        note = _camera_mode({"camera_fit": json.loads(json.dumps(rep))})
+        assert f"Camera: {rep['mode']}" in note and (
+            f"may be off by up to {rep['possible_error_mm']:.1f} mm (2 sigma)" in note
+        ), note
         assert abs(rep["height_m"] - true_h) <= max(3 * rep["height_sigma_m"], 0.01), (desc, rep)
-        if np.median(err) > 0.002:
-            # only where the run itself says the height correction may be off by that much
+        if np.median(err) > 0.002 or np.percentile(err, 95) > 0.005:
+            # only where the run itself says the height correction may be off by that much:
+            # with nothing else, the marker's printed scale (0.2 %) moves the height by
+            # 0.2 % x (H - h) / h, and its apparent size cannot tell the two apart
             assert name == "nothing else" and cal.possible_error_m > 0.002, desc
             assert any("add the camera's measured height" in w for w in view_warnings(cal))
         # sigma_xy is the error's scale, not a multiple of it. (Within one short session

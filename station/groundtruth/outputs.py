@@ -77,7 +77,7 @@ def camera_fit_report(cal: Calibration) -> dict[str, Any]:
         "robot_marker_frames": fit.robot_frames,
         "robot_marker_size_fitted_m": round(fit.robot_size, 5),
         "residual_rms_px": {k: round(v, 3) for k, v in fit.rms_px.items()},
-        # 2 sigma of the height correction at the farthest floor marker from the nadir
+        # 2 sigma of the height correction, at its worst over the floor markers' corners
         "possible_error_mm": round(cal.possible_error_m * 1e3, 2),
         "camera_file_check": None
         if (ck := cal.camera_check) is None

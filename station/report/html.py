@@ -57,6 +57,17 @@ def _table(s: SessionResult) -> str:
     return f"<table>{head}{''.join(rows)}</table>"
 
 
+def _camera_mode(q: dict[str, Any]) -> str:
+    """Which information pinned the camera, and what that costs (the ground truth's mode)."""
+    fit = q.get("camera_fit")
+    if not fit:
+        return ""
+    return (
+        f" Camera: {html.escape(fit['mode'])}; the height correction may be off by up to "
+        f"{fit['possible_error_mm']:.1f} mm (2 sigma)."
+    )
+
+
 def _quality(s: SessionResult) -> str:
     q = s.gt_quality
     if not q:
@@ -69,7 +80,8 @@ def _quality(s: SessionResult) -> str:
         f"{cov['interpolated']:.1%} interpolated, {cov['missing']:.1%} missing. Calibration: "
         f"held-out RMSE {q['held_out_rmse_mm']:.2f} mm; camera height "
         f"{q['camera_height_m']:.3f} m; intrinsics {html.escape(q['intrinsics'])}; flagged markers "
-        f"{q['flagged_markers'] or 'none'}.</p><p class=small>Held-out residual per floor marker "
+        f"{q['flagged_markers'] or 'none'}.{_camera_mode(q)}</p><p class=small>Held-out residual "
+        "per floor marker "
         f"(mm): {res}</p>" + (f"<ul>{warn}</ul>" if warn else "")
     )
 
