@@ -31,7 +31,9 @@ RESEED_AFTER = 3
 #: the 20 cameras of seeds 7 and 3 (``FIT_SEEDS``) to bring each mode's share within 2 sigma
 #: nearest 95 % there (93.7 % calibrated, 93.2 % estimated, 97.5 % with a measured height;
 #: the covariance taken as propagated, factor 1, would be within 3.4 % of it), and reported
-#: by the bench on other seeds' cameras, held out.
+#: by the bench on other seeds' cameras, held out (seed 11: 93.8 %, 100.0 %, 97.7 %; with
+#: nothing else each camera's error is one draw of its height's error, all ten within 1
+#: sigma there, so the share is over the 99 % goal).
 XY_MAP = 0.30
 XY_PARALLAX = 0.85
 TH_PX = 0.0575
