@@ -31,6 +31,9 @@ def test_process_two_sessions_builds_the_report(tmp_path: Path, sim_sessions: Si
     (session,) = results["sessions"]
     assert session["ground_truth"]["source"] == "overhead camera"
     assert session["ground_truth"]["coverage"]["detected"] > 0.99
+    # which information pinned the camera, and the possible error that leaves
+    fit = session["ground_truth"]["camera_fit"]
+    assert "the robot marker in" in fit["mode"] and fit["possible_error_mm"] > 0, fit
     assert set(session["methods"]) == set(METHODS)  # calibrated too: fitted on the first session
     for name, m in session["methods"].items():
         assert math.isfinite(m["ate_rmse_m"]) and m["ate_rmse_m"] > 0, name
@@ -42,6 +45,7 @@ def test_process_two_sessions_builds_the_report(tmp_path: Path, sim_sessions: Si
     )
     assert "Calibrated kinematics fitted on" in results["notes"][0]
     html = (out / "report.html").read_text()
+    assert f"Camera: {fit['mode']}; the height correction may be off by up to " in html
     images = re.findall(r'src="data:image/png;base64,([^"]+)"', html)
     # bars, the best few, error over, pose over time, RPE, one per method; the session has
     # LiDAR scans: a map from the ground truth and one per method

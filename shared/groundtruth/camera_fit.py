@@ -219,9 +219,8 @@ def _covariance(J: F64, groups: dict[str, F64], prob: _Problem) -> F64:
     degrees of freedom left: the robot marker's residuals are heavy-tailed
     (about 1.7x their median-based scale) and each frame's pose, solved inside
     the residual, takes 3 of its 8. With the median-based scale the thousands
-    of robot corners claimed about three times the information they hold (the
-    bench's seed 7: the point under the camera up to 5 sigma off; 2-sigma
-    coverage with a measured height 83.5 % held out, now 97.7 %).
+    of robot corners claimed about three times the information they hold (on
+    the bench's seed 7 the point under the camera was up to 5 sigma off).
     """
     rows = []
     dof = {"floor": 14, "robot": 3 * len(prob.robot_px)}  # parameters each group pins
