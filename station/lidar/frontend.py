@@ -25,8 +25,9 @@ whose best fit still fails is flagged (``ok`` is False), not trusted.
 
 from __future__ import annotations
 
+import dataclasses
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -47,6 +48,16 @@ SEARCH_STEP_DEG = 4.0
 OPEN_BLOCKS = 400  # the correlative search refines at most this many coarse blocks
 SHARE_TIE = 0.05  # fits this close are a tie: the earlier start wins
 SEARCH_HEADINGS_DEG = (-60.0, -40.0, -20.0, 20.0, 40.0, 60.0)  # ICP starts around a start
+EASY_RATIO = 0.95  # the guess alone is accepted at this fit ratio, if ICP stayed near it
+CLOSE_M, CLOSE_RAD = 0.05, math.radians(2.0)  # starts (or a result and its start) this close
+LINE_DEGENERACY = 0.3  # below this eigenvalue ratio a match is slid along its weak direction
+LINE_OFFSETS = np.concatenate((-np.arange(1.6, 0.0, -0.2), np.arange(0.2, 1.61, 0.2)))  # m
+LINE_GAIN = 0.03  # a slid pose re-matched when its share beats the match's by this
+AMBIGUOUS_M = 0.4  # an as-good share this far along the weak direction: ambiguous
+SEARCH_SHARE = 0.6  # a passing fit below this share still tries the search
+STAND_M = 0.1  # a prior step shorter than this is a robot standing still
+COS_ALONG = math.cos(math.radians(30.0))  # a prior within this of the weak direction
+AMBIGUOUS_SIGMA_M = 1.0  # the covariance of an ambiguous match along its weak direction
 
 
 @dataclass(frozen=True)
@@ -64,8 +75,11 @@ class Fit:
 class RobustMatch:
     result: IcpResult
     fit: Fit
-    start: str  # which start won: guess, zero, search, correlative
+    start: str  # which start won: guess, zero, search, correlative, slide, or a caller's
     tries: int  # ICP runs spent
+    #: an as-good fit lies far along the weak direction: the guess's position along it kept
+    ambiguous: bool = False
+    covariance: FloatArray | None = None  # (x, y, theta), inflated along an ambiguous direction
 
     @property
     def ok(self) -> bool:
@@ -102,6 +116,17 @@ class Reference:
 
     def fit(self, moved: FloatArray) -> Fit:
         """The fit of source points already moved into the target frame."""
+        on = self._on(moved)
+        o = self.origin
+        local = transform(moved - o[:2], 0.0, 0.0, -o[2]) if any(o) else moved
+        r = np.hypot(local[:, 0], local[:, 1])
+        seen = (r <= self.reach[self._bins(local)] + 0.2) | on
+        share, overlap = float(on.mean()), float(seen.mean())
+        ratio = share / overlap if overlap >= MIN_OVERLAP else 0.0
+        return Fit(share, overlap, ratio)
+
+    def _on(self, moved: FloatArray) -> np.ndarray:
+        """Which points lie on a wall of the target."""
         # on a wall: within FIT_DIST of its line, and near one of its points (sparse
         # beams far away sample a wall 10 cm apart, so a point-to-point gate would
         # fail right poses)
@@ -110,13 +135,11 @@ class Reference:
         j = i[on]
         off = np.einsum("ij,ij->i", self.target.normals[j], moved[on] - self.target.points[j])
         on[np.flatnonzero(on)[np.abs(off) > FIT_DIST]] = False
-        o = self.origin
-        local = transform(moved - o[:2], 0.0, 0.0, -o[2]) if any(o) else moved
-        r = np.hypot(local[:, 0], local[:, 1])
-        seen = (r <= self.reach[self._bins(local)] + 0.2) | on
-        share, overlap = float(on.mean()), float(seen.mean())
-        ratio = share / overlap if overlap >= MIN_OVERLAP else 0.0
-        return Fit(share, overlap, ratio)
+        return on
+
+    def share(self, moved: FloatArray) -> float:
+        """The share of :meth:`fit` alone (no overlap): cheap enough for a line search."""
+        return float(self._on(moved).mean()) if len(moved) else 0.0
 
     @property
     def grid(self) -> _Blurred:
@@ -193,6 +216,45 @@ class _Blurred:
         return [p for _, p in found[:keep]]
 
 
+def _line_profile(
+    src: FloatArray, ref: Reference, r: IcpResult
+) -> tuple[tuple[float, float], FloatArray, FloatArray] | None:
+    """The on-wall share of ``src`` slid along the match's weak direction, or None.
+
+    None when the weak direction is mostly a rotation (nothing to slide along).
+    Returns the unit direction (target frame) and the offsets with their shares.
+    """
+    w = r.weak_direction
+    norm = math.hypot(w[0], w[1])
+    if r.degeneracy >= LINE_DEGENERACY or norm < 0.7:
+        return None
+    u = (w[0] / norm, w[1] / norm)
+    moved = transform(src, r.x, r.y, r.theta)
+    shares = np.array([ref.share(moved + np.array(u) * s) for s in LINE_OFFSETS])
+    return u, LINE_OFFSETS, shares
+
+
+def _covariance(r: IcpResult, n_points: int, weak: tuple[float, float] | None) -> FloatArray:
+    """An (x, y, theta) covariance of the match, inflated along ``weak`` when it is ambiguous.
+
+    From the point-to-line information (the degeneracy's eigen-decomposition,
+    unscaled): sigma^2 (J^T J)^-1 with sigma the inlier RMSE (at least 1 cm, the
+    range noise), floored so a near-singular direction stays finite.
+    """
+    sigma2 = max(r.rmse if math.isfinite(r.rmse) else 0.1, 0.01) ** 2
+    # a per-point information of ~1 per unit direction, as the eigenvalue ratio says
+    n = max(n_points * r.inlier_share, 3.0)
+    lam = max(r.degeneracy, 1e-3)
+    cov = np.diag([sigma2 / n, sigma2 / n, sigma2 / n / 4.0])  # rotation: radius ~2 m
+    wx, wy, wt = r.weak_direction
+    v = np.array([wx, wy, wt / 2.0])
+    cov += (sigma2 / n) * (1.0 / lam - 1.0) * np.outer(v, v)
+    if weak is not None:  # the slide along the corridor is unknown to about a metre
+        u = np.array([weak[0], weak[1], 0.0])
+        cov += AMBIGUOUS_SIGMA_M**2 * np.outer(u, u)
+    return cov
+
+
 def robust_match(
     src: FloatArray,
     ref: Reference,
@@ -200,43 +262,103 @@ def robust_match(
     match: Callable[[FloatArray, Target, Pose], IcpResult],
     *,
     search: bool = True,
+    starts: Sequence[tuple[Pose, str]] = (),
+    prior: Pose | None = None,
 ) -> RobustMatch:
     """Match ``src`` onto ``ref`` from ``guess``, trying harder only when the fit fails.
 
-    Of the results, the most points on the reference's walls wins; within
+    The cheap starts (the guess, the caller's other ``starts``, zero motion)
+    are all tried unless the guess's own result is an easy accept (its fit
+    passes at ``EASY_RATIO`` and ICP stayed near the guess): a wrong minimum
+    passes the ratio check too, and only a comparison with other starts
+    shows it. The best result is then slid along its weak direction (a
+    corridor's axis) and re-matched from a clearly better offset. Of the
+    results, the most points on the reference's walls wins; within
     ``SHARE_TIE`` of that the earliest start (the guess first) does: in a
     corridor zero motion fits as well as the true step, and only the guess
-    knows the robot moved.
+    knows the robot moved. Where the slide finds an equally good fit far
+    along the weak direction, the match is *ambiguous*: the guess's position
+    along that direction is kept (``prior``'s, the guess's when None: no
+    sliding), and the covariance is inflated along it.
     """
     tried: list[tuple[IcpResult, Fit, str]] = []
 
-    def run(init: Pose, name: str) -> RobustMatch | None:
+    def run(init: Pose, name: str) -> Fit:
         r = match(src, ref.target, init)
         tried.append((r, ref.fit(transform(src, r.x, r.y, r.theta)), name))
-        return pick() if tried[-1][1].ok else None
+        return tried[-1][1]
 
-    def pick() -> RobustMatch:
+    def pick() -> tuple[IcpResult, Fit, str]:
         top = max(f.share for _, f, _ in tried)
-        r, f, name = next(t for t in tried if t[1].share >= top - SHARE_TIE)
-        return RobustMatch(r, f, name, len(tried))
+        return next(t for t in tried if t[1].share >= top - SHARE_TIE)
 
     zero = (0.0, 0.0, 0.0)
-    starts: list[tuple[Pose, str]] = [(guess, "guess")]
-    if math.hypot(guess[0], guess[1]) > 1e-3 or abs(guess[2]) > 1e-3:
-        starts.append((zero, "zero"))
-    if search:
-        # several headings around both starts (ICP's basin is some tens of degrees)
-        starts += [
-            ((p[0], p[1], p[2] + math.radians(d)), "search")
-            for p, _ in list(starts)
-            for d in SEARCH_HEADINGS_DEG
-        ]
-    for init, name in starts:
-        if (done := run(init, name)) is not None:
-            return done
-    if search:
+    cheap: list[tuple[Pose, str]] = [(guess, "guess"), *starts, (zero, "zero")]
+    inits: list[Pose] = []
+    for init, name in cheap:
+        if any(_close(init, p) for p in inits):
+            continue  # ICP from a start this close ends in the same minimum
+        inits.append(init)
+        f = run(init, name)
+        easy = f.ratio >= EASY_RATIO or tried[0][0].degeneracy >= LINE_DEGENERACY
+        if len(tried) == 1 and f.ok and easy and _close(tried[0][0].pose, guess):
+            break  # an easy accept: dense logs keep their speed
+    if search and not _good(pick()[1]):
+        # several headings around the cheap starts (ICP's basin is some tens of degrees)
+        for p in inits[:2]:
+            for d in SEARCH_HEADINGS_DEG:
+                if _good(run((p[0], p[1], p[2] + math.radians(d)), "search")):
+                    break
+            if _good(pick()[1]):
+                break
+    if search and not _good(pick()[1]):
         # the last resort: every heading, translations on a coarse grid
         for init in ref.grid.best(src, zero, keep=4):
-            if (done := run(init, "correlative")) is not None:
-                return done
-    return pick()
+            if _good(run(init, "correlative")):
+                break
+    best, fit, name = pick()
+    weak: tuple[float, float] | None = None
+    prof = _line_profile(src, ref, best)
+    if prof is not None:
+        u, offs, shares = prof
+        k = int(np.argmax(shares))
+        if shares[k] > fit.share + LINE_GAIN:
+            run((best.x + offs[k] * u[0], best.y + offs[k] * u[1], best.theta), "slide")
+            best, fit, name = pick()
+            prof = _line_profile(src, ref, best)
+    if prof is not None and fit.ok:
+        u, offs, shares = prof
+        far = np.abs(offs) >= AMBIGUOUS_M
+        to = guess if prior is None else prior
+        if np.any(shares[far] >= fit.share - SHARE_TIE) and _along(to, u):
+            # equally good far along the corridor: keep the prior's position along it
+            weak = u
+            gx, gy = to[0] - best.x, to[1] - best.y
+            s = gx * u[0] + gy * u[1]
+            best = dataclasses.replace(best, x=best.x + s * u[0], y=best.y + s * u[1])
+            fit = ref.fit(transform(src, best.x, best.y, best.theta))
+    cov = _covariance(best, len(src), weak)
+    return RobustMatch(best, fit, name, len(tried), weak is not None, cov)
+
+
+def _good(f: Fit) -> bool:
+    """A fit that ends the search: it passes, with enough of the scan on walls.
+
+    A pass at a low share (half the scan in view, most of that on walls) is
+    how a wrong heading in a symmetric room looks, so the search goes on.
+    """
+    return f.ok and f.share >= SEARCH_SHARE
+
+
+def _along(prior: Pose, u: tuple[float, float]) -> bool:
+    """Whether ``prior`` can place a match along ``u``: it stands, or it moves along ``u``.
+
+    A robot drives along a corridor, so its steps know the corridor's axis; a
+    step across ``u`` (a turn in a doorway) says nothing about a slide along it.
+    """
+    d = math.hypot(prior[0], prior[1])
+    return d < STAND_M or abs(prior[0] * u[0] + prior[1] * u[1]) >= COS_ALONG * d
+
+
+def _close(a: Pose, b: Pose) -> bool:
+    return math.hypot(a[0] - b[0], a[1] - b[1]) < CLOSE_M and abs(a[2] - b[2]) < CLOSE_RAD

@@ -80,6 +80,10 @@ class IcpResult:
         return self.degeneracy < DEGENERACY_THRESHOLD
 
     @property
+    def pose(self) -> tuple[float, float, float]:
+        return (self.x, self.y, self.theta)
+
+    @property
     def matrix(self) -> FloatArray:
         return se2_matrix(self.x, self.y, self.theta)
 

@@ -56,9 +56,16 @@ MODES = ("scan_to_scan", "scan_to_map")
 class LidarOdometry:
     trajectory: Trajectory  # one pose per scan, the first at the origin (or at ``start``)
     results: list[IcpResult]  # one per scan after the first
-    #: per matched scan: whether the fit check failed even after the search (robust only)
+    #: per matched scan: whether the match is not to be trusted in full (robust only): its
+    #: fit check failed even after the search, or it was ambiguous along a weak direction
     flagged: list[bool] = field(default_factory=list)
     searched: int = 0  # matches that needed more than the cheap starts
+    #: per matched scan (robust only): ambiguous along its weak direction (a corridor's
+    #: axis), where the prior's position along it was kept
+    ambiguous: list[bool] = field(default_factory=list)
+    #: per matched scan (robust only): the step's (x, y, theta) covariance, inflated along
+    #: an ambiguous direction
+    covariances: list[FloatArray] = field(default_factory=list)
 
     @property
     def degenerate_share(self) -> float:
@@ -93,6 +100,9 @@ def odom_lookup(odom: FloatArray) -> Callable[[int], Pose] | None:
 #: a fifth of the simulated range noise (measured: 1 mm instead costs 25 % in speed,
 #: and moves the simulated sessions' ATE by at most 0.3 cm, either way)
 RESKEW_M = 2e-3
+#: an ambiguous match (a corridor) keeps the median of this many last verified steps along
+#: its weak direction: one wrong step that looked verified must not become the prior
+STEADY_STEPS = 5
 
 
 def _skew_change(
@@ -188,15 +198,33 @@ def icp_odometry(
     poses: list[Pose] = [(0.0, 0.0, 0.0)]
     results: list[IcpResult] = []
     flagged: list[bool] = []
+    ambiguous: list[bool] = []
+    covariances: list[FloatArray] = []
     searched = 0
     velocity: Pose = (0.0, 0.0, 0.0)  # body frame, m/s and rad/s: the last increment's
+    # the last increment a match verified (fit passed, not ambiguous): the prior of the next
+    # step. A corridor's ambiguous or failed match must not become the next guess, or one
+    # zero step along a corridor makes every following one zero too
+    trusted: Pose = (0.0, 0.0, 0.0)
+    steady: deque[Pose] = deque(maxlen=STEADY_STEPS)  # the last verified steps
     prev_pts = points(scans[0], velocity)
     window: deque[FloatArray] = deque([prev_pts], maxlen=map_scans)
     for k in range(1, len(scans)):
         a, b = scans[k - 1], scans[k]
         dt = (t[k] - t[k - 1]) / 1e9
         # the source's odometry, else constant velocity (over this scan's own interval)
-        step = relative(odom(a.t_ns), odom(b.t_ns)) if odom is not None else advance(velocity, dt)
+        cv = advance(velocity, dt)
+        step = relative(odom(a.t_ns), odom(b.t_ns)) if odom is not None else cv
+        starts: list[tuple[Pose, str]] = []
+        if odom is None and robust:
+            # the last verified step first: the keyframed logs keep a scan per metre or
+            # 20 degrees at any speed, and constant velocity over an interval four times
+            # the last one turns a 30-degree step into 120 degrees
+            step, starts = trusted, [(cv, "velocity")]
+        prior: Pose | None = None  # the guess's: the source's odometry knows best
+        if steady and odom is None:
+            m = np.median(np.array(steady), axis=0)
+            prior = (float(m[0]), float(m[1]), float(m[2]))
         if heading is not None and heading.covers(a.t_ns, b.t_ns):
             step = (step[0], step[1], heading.change(a.t_ns, b.t_ns))
         guess = se2_params(se2_matrix(*poses[-1]) @ se2_matrix(*step))
@@ -213,10 +241,15 @@ def icp_odometry(
                 local = transform(np.vstack(window), *se2_params(inv))
                 target = Target(voxel_means(local, map_voxel) if map_voxel > 0 else local)
             if robust:
-                rm = robust_match(pts, Reference(target, prev_pts), step, match)
+                rm = robust_match(
+                    pts, Reference(target, prev_pts), step, match, starts=starts, prior=prior
+                )
                 r = rm.result
-                flagged.append(not rm.ok)
-                searched += rm.start not in ("guess", "zero")
+                flagged.append(not rm.ok or rm.ambiguous)
+                ambiguous.append(rm.ambiguous)
+                assert rm.covariance is not None
+                covariances.append(rm.covariance)
+                searched += rm.start in ("search", "correlative")
             else:
                 r = match(pts, target, step)
             if deskew and deskew_passes == 2 and b.timed and r.inlier_share >= min_inliers:
@@ -228,6 +261,9 @@ def icp_odometry(
             pose = se2_params(se2_matrix(*poses[-1]) @ se2_matrix(r.x, r.y, r.theta))
             if r.inlier_share < min_inliers:
                 pose = guess  # a failed match: keep the guess, do not chain the failure
+            elif not robust or not flagged[-1]:
+                trusted = relative(poses[-1], pose)
+                steady.append(trusted)
         velocity = twist(relative(poses[-1], pose), dt)
         poses.append(pose)
         if len(pts) >= 3:
@@ -236,7 +272,7 @@ def icp_odometry(
 
     p = np.array(poses)
     traj = Trajectory(t, p[:, 0], p[:, 1], np.unwrap(p[:, 2]))
-    return LidarOdometry(traj, results, flagged, searched)
+    return LidarOdometry(traj, results, flagged, searched, ambiguous, covariances)
 
 
 def interpolate(traj: Trajectory, t_ns: np.ndarray) -> Trajectory:
