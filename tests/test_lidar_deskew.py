@@ -276,3 +276,23 @@ def test_deskew_along_known_poses_puts_every_beam_on_the_walls() -> None:
         placed = _wall_distance(transform(flat.points(), *mid))
         assert np.median(skewed) > 0.02  # drawn from one pose, the walls smear
         assert placed.max() < 1e-3  # from each beam's own pose, every end point is on a wall
+
+
+def test_poses_past_the_last_scan_are_extrapolated_then_held() -> None:
+    """A session's last records come after its last revolution: held there, a robot turning
+    at 1.7 rad/s read 20 degrees off at the last record; the end interval's velocity carries
+    the pose on for up to two intervals."""
+    t = np.arange(6, dtype=np.int64) * 142_857_143  # 7 Hz scans
+    w, v = 1.7, 0.3  # rad/s, m/s along x (a straight-line model suffices for the check)
+    s = t / 1e9
+    traj = Trajectory(t, v * s, 0.0 * s, w * s)
+    q = np.array([-1000, t[-1] + 50_000_000, t[-1] + 2 * 142_857_143, t[-1] + 10 * 142_857_143])
+    out = interpolate(traj, q)
+    qs = (q - t[0]) / 1e9
+    assert out.theta[0] == pytest.approx(w * qs[0], abs=1e-9)  # before the first, the same way
+    assert out.theta[1] == pytest.approx(w * qs[1], abs=1e-9)
+    assert out.theta[2] == pytest.approx(w * qs[2], abs=1e-9)
+    assert out.x[2] == pytest.approx(v * qs[2], abs=1e-9)
+    assert out.theta[3] == pytest.approx(out.theta[2], abs=1e-9)  # beyond two intervals: held
+    inside = interpolate(traj, t[1:3] + 1000)
+    assert inside.theta == pytest.approx(w * (t[1:3] + 1000) / 1e9, abs=1e-9)

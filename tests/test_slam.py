@@ -57,6 +57,45 @@ def test_keyframed_log_is_matched_without_a_guess() -> None:
     assert np.mean(e_rob > 0.2) < 0.1
 
 
+ACES = CARMEN / "aces-corrected.log.gz"
+
+
+def test_corridor_is_not_slid_along_and_its_ambiguity_is_flagged() -> None:
+    """ACES scans 40-70 run down corridors a metre apart: plain ICP slides along them (its
+    median step error is metres); the robust matcher keeps the verified step where a slide
+    fits as well, flags those matches and inflates their covariance along the corridor."""
+    scans = read_carmen(need(ACES)).scans[40:70]
+    t = scan_times_ns(scans)
+    ref = np.array([s.pose for s in scans])
+    plain = icp_odometry(scans, t, mode="scan_to_scan", robust=False).trajectory
+    lo = icp_odometry(scans, t, mode="scan_to_scan", robust=True)
+    e_plain = _pair_errors(ref, np.column_stack((plain.x, plain.y, plain.theta)))
+    e_rob = _pair_errors(
+        ref, np.column_stack((lo.trajectory.x, lo.trajectory.y, lo.trajectory.theta))
+    )
+    amb = np.flatnonzero(lo.ambiguous)
+    sigma = np.array([math.sqrt(np.linalg.eigvalsh(c)[-1]) for c in lo.covariances])
+    print(
+        f"aces 40-70: plain median {np.median(e_plain):.3f} m, "
+        f"off>20cm {np.mean(e_plain > 0.2):.0%};"
+        f" robust {np.median(e_rob):.3f} m, {np.mean(e_rob > 0.2):.0%}, ambiguous {list(amb)},"
+        f" sigma ambiguous {sigma[amb].round(2)}, others <= {np.delete(sigma, amb).max():.3f} m"
+    )
+    # measured: plain 2.02 m median, 90 % off; robust 2.6 cm, none off, 2 ambiguous
+    assert np.median(e_plain) > 1.0  # the failure mode is there
+    assert np.median(e_rob) < 0.04
+    assert np.mean(e_rob > 0.2) < 0.05
+    assert 1 <= len(amb) <= 6
+    assert all(lo.flagged[i] for i in amb)
+    assert np.all(e_rob[amb] < 0.3)  # kept at the prior along the corridor, not slid
+    # the graph can tell them apart: ~1 m along the corridor against ~1 cm elsewhere
+    assert np.all(sigma[amb] > 0.9) and np.delete(sigma, amb).max() < 0.05
+    for i in amb:  # the inflated axis is the match's weak direction (the corridor's)
+        w = np.linalg.eigh(lo.covariances[i])[1][:2, -1]
+        u = np.array(lo.results[i].weak_direction[:2])
+        assert abs(float(w @ u)) / np.linalg.norm(u) > 0.9
+
+
 def test_backward_stamps_are_fixed_and_the_rest_kept(tmp_path: Path) -> None:
     log = read_carmen(need(OREBRO))
     lines = []

@@ -275,14 +275,34 @@ def icp_odometry(
     return LidarOdometry(traj, results, flagged, searched, ambiguous, covariances)
 
 
+#: beyond its first or last scan a trajectory is extrapolated at its end interval's
+#: velocity for at most this many of those intervals, then held
+EXTRAPOLATE_INTERVALS = 2.0
+
+
 def interpolate(traj: Trajectory, t_ns: np.ndarray) -> Trajectory:
-    """Poses at ``t_ns`` (linear, held at the ends), for one pose per record."""
+    """Poses at ``t_ns``, for one pose per record: linear, extrapolated a little at the ends.
+
+    A session's last records come after its last complete revolution (up to
+    one revolution and a record later): held there, a robot turning at
+    1.7 rad/s showed a 20-degree heading error at the last record. The end
+    intervals' velocities carry the poses on for up to
+    ``EXTRAPOLATE_INTERVALS`` of them; beyond that the pose is held.
+    """
     tq = np.asarray(t_ns, dtype=np.int64)
     ts = (traj.t_ns - traj.t_ns[0]).astype(np.float64)
     q = (tq - traj.t_ns[0]).astype(np.float64)
-    return Trajectory(
-        tq, np.interp(q, ts, traj.x), np.interp(q, ts, traj.y), np.interp(q, ts, traj.theta)
-    )
+    out = [np.interp(q, ts, v) for v in (traj.x, traj.y, traj.theta)]
+    if len(ts) >= 2:
+        for end, nb, side in ((0, 1, q < ts[0]), (-1, -2, q > ts[-1])):
+            span = ts[end] - ts[nb]
+            if span == 0 or not side.any():
+                continue
+            reach = EXTRAPOLATE_INTERVALS * abs(span)
+            dt = np.clip(q[side] - ts[end], -reach, reach)
+            for o, v in zip(out, (traj.x, traj.y, traj.theta), strict=True):
+                o[side] = v[end] + (v[end] - v[nb]) / span * dt
+    return Trajectory(tq, out[0], out[1], out[2])
 
 
 def scan_speed(traj: Trajectory) -> tuple[np.ndarray, np.ndarray]:
