@@ -61,6 +61,11 @@ from station.lidar.scans import FloatArray
 METHODS = ("point_to_point", "point_to_line")
 DEGENERACY_THRESHOLD = 0.02  # below this eigenvalue ratio a match is flagged degenerate
 COARSE_TOL = 1e-3  # m and rad: convergence of every gate but the last
+#: ... and its iterations at most: a wide gate that has not settled by then oscillates
+#: between pairings (measured on the keyframed logs: starts away from the answer took
+#: 29 iterations on average, up to 50 a gate; 10, and 20 for the last gate in odometry,
+#: leave the pair errors as they were at 1.6x the speed)
+COARSE_MAX_ITER = 10
 
 
 @dataclass(frozen=True)
@@ -203,8 +208,9 @@ def icp(
         converged = False
         # a wide gate only has to bring the estimate into the next one's reach:
         # converging it to ``tol`` would spend iterations the last gate redoes
-        eps = tol if g == len(gates) - 1 else max(tol, COARSE_TOL)
-        for _ in range(max_iter):
+        last = g == len(gates) - 1
+        eps = tol if last else max(tol, COARSE_TOL)
+        for _ in range(max_iter if last else min(max_iter, COARSE_MAX_ITER)):
             iterations += 1
             moved = transform(src, x, y, th)
             dist, idx = tgt.tree.query(moved, distance_upper_bound=gate)

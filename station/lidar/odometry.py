@@ -103,6 +103,8 @@ RESKEW_M = 2e-3
 #: an ambiguous match (a corridor) keeps the median of this many last verified steps along
 #: its weak direction: one wrong step that looked verified must not become the prior
 STEADY_STEPS = 5
+#: ICP iterations of the last gate at most (see icp.COARSE_MAX_ITER)
+MAX_ITER = 20
 
 
 def _skew_change(
@@ -193,7 +195,9 @@ def icp_odometry(
         return deskew_scan(scan, velocity, heading) if deskew else scan.points()
 
     def match(pts: FloatArray, target: Target, init: Pose) -> IcpResult:
-        return icp(pts, target, init, method=method, max_dist=max_dist, trim=trim)
+        return icp(
+            pts, target, init, method=method, max_dist=max_dist, trim=trim, max_iter=MAX_ITER
+        )
 
     poses: list[Pose] = [(0.0, 0.0, 0.0)]
     results: list[IcpResult] = []
