@@ -5,7 +5,7 @@ scans and no odometry guess (the keyframed public logs: 0.5-1 m and 20-30
 degrees between scans) that is often a wrong one, with a good-looking inlier
 share: the wide gate pairs almost every point with *something*. What a wrong
 minimum cannot easily fake is the share of points lying on the reference's
-walls (within ``FIT_DIST`` of a wall line), compared with the share the
+walls (within ``FIT_DIST`` of a wall line, more far away), compared with the share the
 reference could have seen at all (its overlap: a point inside the reference
 scan's field of view and not behind its walls). Measured on Orebro (1-3 m
 between scans): 0.7-0.97 at the right pose, mostly 0.3-0.8 at wrong minima;
@@ -38,6 +38,7 @@ from station.lidar.scans import FloatArray
 Pose = tuple[float, float, float]
 
 FIT_DIST = 0.05  # m: a point "on the reference" lies this close to a wall line of it
+FIT_PER_M = 0.005  # ... plus this per metre of range from the reference (m/m)
 NEAR_DIST = 0.3  # m: ... and this close to one of its points
 ACCEPT_RATIO = 0.8  # fit share / overlap share at or above this passes
 MIN_OVERLAP = 0.15  # below this the reference saw too little of the scan to judge
@@ -134,7 +135,10 @@ class Reference:
         on = np.isfinite(d)
         j = i[on]
         off = np.einsum("ij,ij->i", self.target.normals[j], moved[on] - self.target.points[j])
-        on[np.flatnonzero(on)[np.abs(off) > FIT_DIST]] = False
+        # far walls are sampled sparsely and their normals (from 5 neighbours metres
+        # apart) are rough: the tolerance grows with the range from the reference
+        rng = np.hypot(moved[on, 0] - self.origin[0], moved[on, 1] - self.origin[1])
+        on[np.flatnonzero(on)[np.abs(off) > FIT_DIST + FIT_PER_M * rng]] = False
         return on
 
     def share(self, moved: FloatArray) -> float:
