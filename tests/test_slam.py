@@ -37,9 +37,11 @@ def _pair_errors(ref: np.ndarray, est: np.ndarray) -> np.ndarray:
 
 def test_keyframed_log_is_matched_without_a_guess() -> None:
     """Orebro keeps a scan every 1-3 m: plain ICP from constant velocity falls into wrong
-    minima on most pairs; the robust matcher (fit check, starts, search) does not."""
+    minima on most pairs; the robust matcher (fit check, starts, search) does not. The whole
+    log (237 scans): its first 40 hold most of the failures (5 of its 7 pairs off by more
+    than 20 cm), a window that short would measure the start, not the matcher."""
     log = read_carmen(need(OREBRO))
-    scans = log.scans[:40]
+    scans = log.scans
     t = scan_times_ns(scans)
     ref = np.array([s.pose for s in scans])
     plain = icp_odometry(scans, t, mode="scan_to_scan", robust=False).trajectory
@@ -48,13 +50,14 @@ def test_keyframed_log_is_matched_without_a_guess() -> None:
     e_plain = _pair_errors(ref, np.column_stack((plain.x, plain.y, plain.theta)))
     e_rob = _pair_errors(ref, np.column_stack((tr.x, tr.y, tr.theta)))
     print(
-        f"orebro 40 scans: plain median {np.median(e_plain):.3f} m, off>20cm "
+        f"orebro {len(scans)} scans: plain median {np.median(e_plain):.3f} m, off>20cm "
         f"{np.mean(e_plain > 0.2):.0%}; robust {np.median(e_rob):.3f} m, "
         f"{np.mean(e_rob > 0.2):.0%}, flagged {sum(robust.flagged)}"
     )
+    # measured: plain median 2.4 m, 86 % off; robust 2.8 cm, 3.0 % off by > 20 cm (session 4: 3.4 %)
     assert np.median(e_plain) > 0.5  # the failure mode is there
-    assert np.median(e_rob) < 0.05
-    assert np.mean(e_rob > 0.2) < 0.1
+    assert np.median(e_rob) < 0.04
+    assert np.mean(e_rob > 0.2) < 0.05
 
 
 ACES = CARMEN / "aces-corrected.log.gz"

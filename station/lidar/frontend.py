@@ -52,7 +52,8 @@ SEARCH_HEADINGS_DEG = (-60.0, -40.0, -20.0, 20.0, 40.0, 60.0)  # ICP starts arou
 EASY_RATIO = 0.95  # the guess alone is accepted at this fit ratio, if ICP stayed near it
 CLOSE_M, CLOSE_RAD = 0.05, math.radians(2.0)  # starts (or a result and its start) this close
 LINE_DEGENERACY = 0.3  # below this eigenvalue ratio a match is slid along its weak direction
-LINE_OFFSETS = np.concatenate((-np.arange(1.6, 0.0, -0.2), np.arange(0.2, 1.61, 0.2)))  # m
+LINE_STEP = 0.2  # m: the slide's offsets, every LINE_STEP up to 2.4 m either way
+LINE_OFFSETS = LINE_STEP * np.concatenate((-np.arange(12, 0, -1), np.arange(1, 13)))
 LINE_GAIN = 0.03  # a slid pose re-matched when its share beats the match's by this
 AMBIGUOUS_M = 0.4  # an as-good share this far along the weak direction: ambiguous
 SEARCH_SHARE = 0.6  # a passing fit below this share still tries the search
@@ -337,8 +338,12 @@ def robust_match(
         if np.any(shares[far] >= fit.share - SHARE_TIE) and _along(to, u):
             # equally good far along the corridor: keep the prior's position along it
             weak = u
-            gx, gy = to[0] - best.x, to[1] - best.y
-            s = gx * u[0] + gy * u[1]
+            s = (to[0] - best.x) * u[0] + (to[1] - best.y) * u[1]
+            # two walls a step apart (a profile with two peaks) are no featureless
+            # corridor: the peak nearest the prior, not the valley between them
+            near = np.concatenate(([0.0], offs[shares >= fit.share - SHARE_TIE]))
+            c = float(near[np.argmin(np.abs(near - s))])
+            s = s if abs(c - s) <= LINE_STEP else c
             best = dataclasses.replace(best, x=best.x + s * u[0], y=best.y + s * u[1])
             fit = ref.fit(transform(src, best.x, best.y, best.theta))
     cov = _covariance(best, len(src), weak)
