@@ -53,7 +53,7 @@ EASY_RATIO = 0.95  # the guess alone is accepted at this fit ratio, if ICP staye
 CLOSE_M, CLOSE_RAD = 0.05, math.radians(2.0)  # starts (or a result and its start) this close
 LINE_DEGENERACY = 0.3  # below this eigenvalue ratio a match is slid along its weak direction
 LINE_STEP = 0.2  # m: the slide's offsets, every LINE_STEP up to 2.4 m either way
-LINE_OFFSETS = LINE_STEP * np.concatenate((-np.arange(12, 0, -1), np.arange(1, 13)))
+LINE_OFFSETS = LINE_STEP * np.concatenate((-np.arange(12.0, 0.0, -1.0), np.arange(1.0, 13.0)))
 LINE_GAIN = 0.03  # a slid pose re-matched when its share beats the match's by this
 AMBIGUOUS_M = 0.4  # an as-good share this far along the weak direction: ambiguous
 SEARCH_SHARE = 0.6  # a passing fit below this share still tries the search
@@ -235,8 +235,8 @@ def _line_profile(
         return None
     u = (w[0] / norm, w[1] / norm)
     moved = transform(src, r.x, r.y, r.theta)
-    shares = np.array([ref.share(moved + np.array(u) * s) for s in LINE_OFFSETS])
-    return u, LINE_OFFSETS, shares
+    shares = np.array([ref.share(moved + np.array(u) * s) for s in LINE_OFFSETS], dtype=np.float64)
+    return u, np.asarray(LINE_OFFSETS, dtype=np.float64), shares
 
 
 def _covariance(r: IcpResult, n_points: int, weak: tuple[float, float] | None) -> FloatArray:
