@@ -12,15 +12,18 @@ between scans): 0.7-0.97 at the right pose, mostly 0.3-0.8 at wrong minima;
 a corridor's wrong step along it fits as well as the right one, which only
 a guess can tell apart.
 
-:func:`robust_match` tries the cheap start first (the caller's guess:
-constant velocity or odometry) and stops when its fit passes, so dense logs
-keep their speed. Otherwise it tries zero motion, then ICP from several
-headings around both, then a correlative search on a coarse
-grid (every heading in 4-degree steps, translations within ``SEARCH_M``,
-scored by the points landing on the reference's blurred walls, as in
-real-time correlative scan matching) whose best few poses are refined by
-ICP. The most points on walls wins (ties to the earlier start); a match
-whose best fit still fails is flagged (``ok`` is False), not trusted.
+:func:`robust_match` compares the cheap starts (the caller's guess, its
+other starts such as constant velocity, zero motion) unless the guess's own
+result is an easy accept, and searches only when none passes: ICP from
+several headings around them, then a correlative search on a coarse grid
+(every heading in 4-degree steps, translations within ``SEARCH_M``, scored
+by the points landing on the reference's blurred walls, as in real-time
+correlative scan matching) whose best few poses are refined by ICP. The
+most points on walls wins (ties to the earlier start); a match whose best
+fit still fails is flagged (``ok`` is False), not trusted. A match with a
+weak direction (a corridor) is slid along it; where a fit as good lies far
+along it the match is *ambiguous* and keeps the prior's position along it,
+with a covariance inflated along it.
 """
 
 from __future__ import annotations
