@@ -82,7 +82,7 @@ class RobustMatch:
     fit: Fit
     start: str  # which start won: guess, zero, search, correlative, slide, or a caller's
     tries: int  # ICP runs spent
-    #: an as-good fit lies far along the weak direction: the guess's position along it kept
+    #: an as-good fit lies far along the weak direction: the prior's position along it kept
     ambiguous: bool = False
     covariance: FloatArray | None = None  # (x, y, theta), inflated along an ambiguous direction
 
