@@ -12,8 +12,9 @@ process`` with every method three times in one run:
 For each: wall time (the command's, start-up included), the speed-up over the
 serial run, the peak resident memory of each process of the run (the
 command and its workers, polled), and whether every output file equals the
-serial run's (results.json, the TUM files, the maps; the report minus its one
-timing figure). Goal: one hour with every method under 60 s on two cores.
+serial run's (results.json, the TUM files, the maps, the report: all but the
+timings, which are not results; station.report.timings). Goal: one hour with
+every method under 60 s on two cores.
 
     python bench/process.py [--minutes 60] [--sessions 6] [--workers 2]
 """
@@ -22,7 +23,6 @@ from __future__ import annotations
 
 import argparse
 import os
-import re
 import subprocess
 import sys
 import tempfile
@@ -35,6 +35,10 @@ from rich.console import Console
 from rich.table import Table
 
 REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+
+from station.report.timings import comparable_outputs  # noqa: E402
+
 ENV = {**os.environ, "PYTHONPATH": str(REPO)}
 
 
@@ -104,12 +108,6 @@ def process(sessions: list[Path], out: Path, extra: list[str], watch: list[int])
     return wall, peaks, cpu
 
 
-def outputs(out: Path) -> dict[str, bytes]:
-    files = {str(p.relative_to(out)): p.read_bytes() for p in sorted(out.rglob("*")) if p.is_file()}
-    files["report.html"] = re.sub(rb"drawn in [0-9.]+ s", b"", files["report.html"])
-    return files
-
-
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--minutes", type=float, default=60.0, help="simulated minutes in all")
@@ -147,9 +145,9 @@ def main() -> None:
             runs["Dask LocalCluster (2 workers)"] = process(
                 sessions, Path(tmp) / "dask", ["--scheduler", cluster.scheduler_address], workers
             )
-        base = outputs(Path(tmp) / "serial")
+        base = comparable_outputs(Path(tmp) / "serial")
         same = {
-            name: outputs(Path(tmp) / folder) == base
+            name: comparable_outputs(Path(tmp) / folder) == base
             for name, folder in zip(runs, ("serial", "pool", "dask"), strict=True)
         }
     serial = runs["serial (--workers 1)"][0]

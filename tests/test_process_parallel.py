@@ -3,12 +3,12 @@
 from __future__ import annotations
 
 import json
-import re
 from pathlib import Path
 
 import pytest
 
 from odomlab_testkit.sessions import Sim, SimSessions
+from station.report.timings import TIMINGS, comparable_outputs
 from tests.conftest import station
 
 # the calibrated kinematics wait for the fit, icp and generalized share one task; few
@@ -30,9 +30,12 @@ def sessions(sim_sessions: SimSessions) -> list[Path]:
 
 
 def _outputs(out: Path) -> dict[str, bytes]:
-    """Every file the run wrote, the report without its one timing figure."""
-    files = {str(p.relative_to(out)): p.read_bytes() for p in sorted(out.rglob("*")) if p.is_file()}
-    files["report.html"] = re.sub(rb"drawn in [0-9.]+ s", b"", files["report.html"])
+    """Every file the run wrote but its timings (which must be there, and apart)."""
+    timings = json.loads((out / TIMINGS).read_text())
+    assert all(s["maps_s"] > 0 for s in timings["sessions"])
+    files = comparable_outputs(out)
+    assert "results.json" in files and "report.html" in files
+    assert b"cpu_s" not in files["results.json"] and b"maps_s" not in files["results.json"]
     return files
 
 

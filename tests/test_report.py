@@ -102,6 +102,13 @@ def test_process_draws_and_scores_maps_of_a_session_with_lidar(
         assert rows[m, "rotary"]["map_in_reference"] > maps["methods"]["rotary"]["in_reference"]
     slam_maps = session["slam_experiment"]["maps"]["methods"]
     assert set(slam_maps) == {f"{m} from {dict(INPUTS)[od]}" for m, od in rows}
+    # timings are not results: the runs' CPU seconds are in timings.json, not results.json
+    assert "cpu_s" not in json.dumps(session)
+    (timed,) = json.loads((out / "timings.json").read_text())["sessions"]
+    assert {(r["method"], r["odometry"]) for r in timed["slam_experiment"]} == {
+        k for k in rows if k[1] != "none"
+    }
+    assert all(r["cpu_s"] > 0 for r in timed["slam_experiment"])
     html = (out / "report.html").read_text()
     assert "SLAM from each odometry input" in html
     for name in slam_maps:

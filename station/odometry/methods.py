@@ -105,6 +105,7 @@ METHODS.update(
             "loop closures verified by their fit, optimised with GTSAM",
             SlamParams,
             slam_graph,
+            shares="slam_front",
         ),
         Method(
             "slam-rbpf",
@@ -112,6 +113,7 @@ METHODS.update(
             "proposal, likelihood weights, adaptive resampling",
             SlamParams,
             slam_rbpf,
+            shares="slam_front",
         ),
     )
 )

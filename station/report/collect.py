@@ -59,6 +59,7 @@ class SessionResult:
     warnings: list[str] = field(default_factory=list)  # "method: what", from the methods
     maps: MapSection | None = None  # None: no LiDAR scans (or none inside the trajectories)
     slam: SlamSection | None = None  # SLAM from each odometry input (None: not run)
+    html: str = ""  # its part of report.html (station.report.html.session_html)
 
 
 Truth = tuple[Trajectory, str, dict[str, Any], GroundTruth | None]  # see ground_truth

@@ -18,6 +18,7 @@ from station.odometry.registry import needs_fit
 from station.report.collect import summary_row
 from station.report.html import write_report, write_results
 from station.report.schedule import Processing, default_workers, executor
+from station.report.timings import write_timings
 
 
 def add_parser(sub: Any) -> None:
@@ -114,6 +115,7 @@ def cmd_process(args: argparse.Namespace) -> int:
     extra = {"notes": notes, "calibration_session": str(cal_session) if cal_session else None}
     report = write_report(results, out, extra)
     write_results(results, out, extra)
+    write_timings(results, job.times, out)
     for r in results:
         for w in r.warnings:
             print(f"station: {r.session_id}: warning: {w}", file=sys.stderr)

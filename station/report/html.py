@@ -14,6 +14,7 @@ from station.report import plots
 from station.report.collect import SessionResult, summary_row
 from station.report.maps import MAX_SCANS, MapScore, MapSection
 from station.report.slam_section import SlamSection
+from station.report.timings import timing
 
 
 def _img(png: bytes, alt: str) -> str:
@@ -113,7 +114,7 @@ def _maps(s: SessionResult) -> str:
         f"{m.tolerance_cells} cell ({cm:g} cm) of an occupied reference cell (are its walls "
         "real?), and the share of the reference's occupied cells within as much of its own "
         "(are the real walls there?). Poses that drift turn and double the walls; both figures "
-        f"drop. Built, scored and drawn in {m.seconds:.1f} s.</p>"
+        f"drop. Built, scored and drawn in {timing(f'{m.seconds:.1f}')} s.</p>"
         f"<table>{head}{''.join(rows)}</table>"
         f"<div class=grid>{''.join(images)}</div>"
     )
@@ -135,7 +136,7 @@ def _slam(s: SessionResult) -> str:
     )
     rows = []
     for r in sec.rows:
-        cpu = "-" if r.cpu_s is None else f"{r.cpu_s:.1f}"
+        cpu = "-" if r.cpu_s is None else timing(f"{r.cpu_s:.1f}")
         note = r.skipped or ("" if r.cpu_s is not None else "the method of the table above")
         rows.append(
             f"<tr><td>{html.escape(r.input_label)}</td><td>{html.escape(r.method)}</td>"
@@ -157,8 +158,8 @@ def _slam(s: SessionResult) -> str:
         "its guesses from the odometry) fed by each odometry input, ours included "
         "(encoder+gyro, the EKF). Each trajectory is scored against the ground truth (ATE "
         "after the best SE(2) fit, beside the odometry's own), each map against the map from "
-        f"the ground-truth poses, as above.{scans} CPU s: the run's CPU time on one core, its "
-        "odometry included.</p>"
+        f"the ground-truth poses, as above.{scans} CPU s: the SLAM run's CPU time on one core "
+        "(its odometry's not counted).</p>"
         f"<table>{head}{''.join(rows)}</table>"
         f"<div class=grid>{''.join(images)}</div>"
     )
@@ -168,6 +169,45 @@ CSS = """body{font-family:sans-serif;max-width:1200px;margin:auto;padding:1em}
 table{border-collapse:collapse;font-size:13px}td,th{border:1px solid #ccc;padding:3px 6px}
 th{background:#eee}img{max-width:100%}.small{font-size:12px;color:#555}
 .grid{display:grid;grid-template-columns:1fr 1fr;gap:8px}"""
+
+
+def session_html(s: SessionResult) -> str:
+    """The session's part of the report, figures drawn (in the task that finishes it)."""
+    parts = [f"<h2>{html.escape(s.session_id)} ({html.escape(s.label)})</h2>"]
+    parts.append(_quality(s))
+    parts.append(_table(s))
+    if s.skipped:
+        parts.append(
+            "<ul>"
+            + "".join(
+                f"<li>{html.escape(k)}: not run: {html.escape(v)}</li>"
+                for k, v in s.skipped.items()
+            )
+            + "</ul>"
+        )
+    if s.warnings:
+        parts.append(
+            "<ul>" + "".join(f"<li>warning: {html.escape(w)}</li>" for w in s.warnings) + "</ul>"
+        )
+    parts.append(_img(plots.error_bars_figure(s), "mean position error per method"))
+    parts.append(_img(plots.all_methods_figure(s), "all methods"))
+    parts.append(_img(plots.error_over_figure(s), "error over time and distance"))
+    parts.append(_img(plots.pose_over_time_figure(s), "x, y, heading and heading error"))
+    parts.append(_img(plots.rpe_figure(s), "relative pose error distributions"))
+    parts.append("<div class=grid>")
+    for k, r in enumerate(s.methods):
+        parts.append(
+            _img(plots.trajectory_figure(s, r, plots.COLORS[k % len(plots.COLORS)]), r.name)
+        )
+    parts.append("</div>")
+    parts.append(_maps(s))
+    parts.append(_slam(s))
+    parts.append(
+        "<details><summary>parameters</summary><pre>"
+        + html.escape(json.dumps({r.name: r.params for r in s.methods}, indent=1, default=str))
+        + "</pre></details>"
+    )
+    return "\n".join(parts)
 
 
 def write_report(sessions: list[SessionResult], out: Path, extra: dict[str, Any]) -> Path:
@@ -183,43 +223,7 @@ def write_report(sessions: list[SessionResult], out: Path, extra: dict[str, Any]
     )
     for note in extra.get("notes", []):
         parts.append(f"<p>{html.escape(note)}</p>")
-    for s in sessions:
-        parts.append(f"<h2>{html.escape(s.session_id)} ({html.escape(s.label)})</h2>")
-        parts.append(_quality(s))
-        parts.append(_table(s))
-        if s.skipped:
-            parts.append(
-                "<ul>"
-                + "".join(
-                    f"<li>{html.escape(k)}: not run: {html.escape(v)}</li>"
-                    for k, v in s.skipped.items()
-                )
-                + "</ul>"
-            )
-        if s.warnings:
-            parts.append(
-                "<ul>"
-                + "".join(f"<li>warning: {html.escape(w)}</li>" for w in s.warnings)
-                + "</ul>"
-            )
-        parts.append(_img(plots.error_bars_figure(s), "mean position error per method"))
-        parts.append(_img(plots.all_methods_figure(s), "all methods"))
-        parts.append(_img(plots.error_over_figure(s), "error over time and distance"))
-        parts.append(_img(plots.pose_over_time_figure(s), "x, y, heading and heading error"))
-        parts.append(_img(plots.rpe_figure(s), "relative pose error distributions"))
-        parts.append("<div class=grid>")
-        for k, r in enumerate(s.methods):
-            parts.append(
-                _img(plots.trajectory_figure(s, r, plots.COLORS[k % len(plots.COLORS)]), r.name)
-            )
-        parts.append("</div>")
-        parts.append(_maps(s))
-        parts.append(_slam(s))
-        parts.append(
-            "<details><summary>parameters</summary><pre>"
-            + html.escape(json.dumps({r.name: r.params for r in s.methods}, indent=1, default=str))
-            + "</pre></details>"
-        )
+    parts += [s.html for s in sessions]  # drawn by each session's last task
     path = out / "report.html"
     write_atomic(path, "\n".join(parts).encode())
     return path

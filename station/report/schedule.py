@@ -21,6 +21,8 @@ registry's order, so any executor gives the same results as the serial one.
 
 from __future__ import annotations
 
+import heapq
+import itertools
 import multiprocessing
 import os
 import queue
@@ -32,12 +34,14 @@ from pathlib import Path
 from typing import Any, TypeVar
 
 from shared.errors import UserError
+from shared.session import read_manifest
+from shared.trajectory import Trajectory
 from station.odometry import calibrated as calib
 from station.odometry.methods import METHODS
 from station.odometry.registry import needs_fit
 from station.report import tasks
 from station.report.collect import SessionResult, Truth, ground_truth
-from station.report.slam_section import SlamRun, fed_inputs, slam_methods
+from station.report.slam_section import SLAM_METHODS, SlamRun, fed_inputs, slam_methods
 
 T = TypeVar("T")
 Done = Callable[[int, str], None]  # (row, what finished): for the progress display
@@ -77,13 +81,19 @@ def executor(workers: int, scheduler: str | None = None) -> Iterator[Executor]:
         return
     ctx = multiprocessing.get_context("forkserver")
     ctx.set_forkserver_preload([tasks.__name__])
-    pool = ProcessPoolExecutor(max_workers=workers, mp_context=ctx)
+    pool = _Pool(workers, ctx)
     try:
         yield pool
     except BaseException:
         pool.shutdown(wait=False, cancel_futures=True)
         raise
     pool.shutdown()
+
+
+class _Pool(ProcessPoolExecutor):
+    def __init__(self, workers: int, ctx: Any) -> None:
+        super().__init__(max_workers=workers, mp_context=ctx)
+        self.workers = workers
 
 
 @contextmanager
@@ -107,13 +117,49 @@ def _dask(address: str) -> Iterator[Executor]:
         client.close()
 
 
+#: rough CPU seconds per LiDAR scan of each kind of task (cProfile'd on simulated sessions
+#: of a minute: rbpf 23 ms, graph 16 ms, ICP scan matching 17 ms; the evaluation, maps and
+#: figures 60 ms, their maps drawing at most MAX_SCANS scans), and per record of anything
+#: else. Only their order matters: the longest chains start first, so no worker is left
+#: with a long task at the end.
+SCAN_COST = {"rbpf": 0.023, "graph": 0.016, "scan_matching": 0.017, "slam_front": 0.055}
+FINISH_SCAN_COST = 0.06
+RECORD_COST = 1e-4
+FRAME_COST = 0.05  # ground truth from the overhead camera
+
+
 @dataclass
 class _Session:
     folder: Path
-    waiting: int  # method groups and models not back yet
+    waiting: int  # method groups, models and SLAM runs not back yet
+    scans: int
+    records: int
+    frames: int
     truth: Truth | None = None
     outcomes: dict[str, tasks.Outcome] = field(default_factory=dict)
-    slam: dict[str, list[SlamRun]] = field(default_factory=dict)  # odometry input -> runs
+    slam: dict[tuple[str, str], list[SlamRun]] = field(default_factory=dict)  # (input, method)
+
+    def cost(self, per_scan: float) -> float:
+        return per_scan * self.scans + RECORD_COST * self.records
+
+
+@dataclass
+class _Task:
+    row: int
+    what: str
+    then: Callable[[Any], None]
+    fn: Callable[..., Any]
+    args: tuple[Any, ...]
+
+
+@dataclass
+class TaskTime:
+    """One task's times (timings.json)."""
+
+    row: str
+    what: str
+    cpu_s: float
+    wall_s: float
 
 
 @dataclass
@@ -127,6 +173,7 @@ class Processing:
     methods: list[str]
     out: Path
     calibration: calib.Calibration | None = field(default=None, init=False)
+    times: list[TaskTime] = field(default_factory=list, init=False)
 
     def __post_init__(self) -> None:
         self._groups = tasks.method_groups(self.methods)
@@ -145,7 +192,7 @@ class Processing:
 
     def rows(self) -> list[tuple[str, int]]:
         """(name, tasks) per row of the progress display: the sessions, then the calibration."""
-        per = len(self._groups) + len(self.models) + len(self._slam_inputs)
+        per = len(self._groups) + len(self.models) + len(self._slam_inputs) * len(self._slam)
         per += 2  # ground truth, evaluation and maps
         rows = [(f.name, per) for f in self.sessions]
         if self.cal_session is not None:
@@ -153,36 +200,64 @@ class Processing:
         return rows
 
     def run(self, ex: Executor, done: Done) -> list[SessionResult]:
-        """Submit, wait, assemble; ``done(row, what)`` as each task comes back."""
-        finished: queue.SimpleQueue[tuple[Future[Any], int, str, Callable[[Any], None]]]
-        finished = queue.SimpleQueue()
-        pending = 0
-        results: list[SessionResult | None] = [None] * len(self.sessions)
-        waiting = len(self._groups) + len(self.models) + len(self._slam_inputs)
-        states = [_Session(f, waiting) for f in self.sessions]
+        """Submit, wait, assemble; ``done(row, what)`` as each task comes back.
 
-        def submit(row: int, what: str, then: Callable[[Any], None], fn: Any, *args: Any) -> None:
-            nonlocal pending
-            pending += 1
-            fut = ex.submit(fn, *args)
-            fut.add_done_callback(lambda f: finished.put((f, row, what, then)))
+        A task is submitted when its inputs exist and a worker is (about to be) free:
+        with workers, the ready task on the longest chain first (a SLAM run, then the
+        tasks whose results feed one); in this process session by session, which keeps
+        the memo of decoded sessions small (tasks.session_input).
+        """
+        inline = isinstance(ex, InlineExecutor)
+        finished: queue.SimpleQueue[tuple[Future[tasks.Timed], _Task]] = queue.SimpleQueue()
+        ready: list[tuple[tuple[float, ...], int, _Task]] = []
+        seq = itertools.count()
+        running = 0
+        names = [f.name for f in self.sessions]
+        if self.cal_session is not None:
+            names.append(self.cal_session.name)
+        results: list[SessionResult | None] = [None] * len(self.sessions)
+        waiting = len(self._groups) + len(self.models) + len(self._slam_inputs) * len(self._slam)
+        states = [_Session(f, waiting, *_counts(f)) for f in self.sessions]
+        slam_cost = max((SCAN_COST[SLAM_METHODS[m]] for m in self._slam), default=0.0)
+
+        def add(row: int, what: str, cost: float, then: Callable[[Any], None], fn: Any,
+                *args: Any) -> None:  # fmt: skip
+            # in this process: the calibration first, then session by session, in order
+            key = (-1.0 if row == len(self.sessions) else row,) if inline else (-cost,)
+            heapq.heappush(ready, (key, next(seq), _Task(row, what, then, fn, args)))
+
+        def pump() -> None:
+            nonlocal running
+            # one more than the workers, so none waits for the driver between two tasks
+            while ready and running < (1 if inline else capacity(ex) + 1):
+                task = heapq.heappop(ready)[2]
+                running += 1
+                ex.submit(tasks.timed, task.fn, *task.args).add_done_callback(back(task))
+
+        def back(task: _Task) -> Callable[[Future[tasks.Timed]], None]:
+            return lambda f: finished.put((f, task))
 
         def outcomes(i: int) -> Callable[[Any], None]:
             def then(value: list[tasks.Outcome] | tasks.Outcome) -> None:
                 for o in value if isinstance(value, list) else [value]:
                     states[i].outcomes[o.name] = o
+                    for m in self._slam if o.name in self._slam_inputs else []:
+                        slam_task(i, o.name, m, o.trajectory)
                 states[i].waiting -= 1
                 maybe_finish(i)
 
             return then
 
-        def slam_runs(i: int, odometry: str) -> Callable[[list[SlamRun]], None]:
+        def slam_task(i: int, od: str, m: str, traj: Trajectory | None) -> None:
             def then(runs: list[SlamRun]) -> None:
-                states[i].slam[odometry] = runs
+                states[i].slam[od, m] = runs
                 states[i].waiting -= 1
                 maybe_finish(i)
 
-            return then
+            add(
+                i, f"{m} from {od}", states[i].cost(SCAN_COST[SLAM_METHODS[m]]), then,
+                tasks.run_slam_input, self.sessions[i], od, m, traj,
+            )  # fmt: skip
 
         def got_truth(i: int) -> Callable[[Truth], None]:
             def then(truth: Truth) -> None:
@@ -197,26 +272,29 @@ class Processing:
                 return
             ordered = [s.outcomes[n] for n in self._order]
             out = self.out / s.folder.name
-            runs = [r for od in self._slam_inputs for r in s.slam[od]] if self._slam else None
+            runs = None
+            if self._slam:
+                runs = [r for od in self._slam_inputs for m in self._slam for r in s.slam[od, m]]
 
             def then(r: SessionResult) -> None:
                 results[i] = r
 
-            submit(
-                i, "evaluation, maps", then, tasks.finish_session, s.folder, s.truth, ordered,
-                self._labels, out, runs,
+            add(
+                i, "evaluation, maps", s.cost(FINISH_SCAN_COST), then, tasks.finish_session,
+                s.folder, s.truth, ordered, self._labels, out, runs,
             )  # fmt: skip
 
-        def method_tasks(i: int, calibrated: bool, shared: bool | None = None) -> None:
-            for names in self._groups:
-                if shared is not None and bool(METHODS[names[0]].shares) != shared:
+        def method_tasks(i: int, calibrated: bool) -> None:
+            for group in self._groups:
+                if needs_fit(group) != calibrated:
                     continue
-                if needs_fit(names) == calibrated:
-                    what = ", ".join(names)
-                    submit(
-                        i, what, outcomes(i), tasks.run_methods, self.sessions[i], names,
-                        self.calibration,
-                    )  # fmt: skip
+                cost = states[i].cost(sum(SCAN_COST.get(METHODS[n].shares, 0.0) for n in group))
+                if any(n in self._slam_inputs for n in group):
+                    cost += states[i].cost(slam_cost)  # (the SLAM runs it feeds wait for it)
+                add(
+                    i, ", ".join(group), cost, outcomes(i), tasks.run_methods, self.sessions[i],
+                    group, self.calibration,
+                )  # fmt: skip
 
         def got_calibration(c: calib.Calibration) -> None:
             self.calibration = c
@@ -225,39 +303,54 @@ class Processing:
 
         def cal_truth(truth: Truth) -> None:
             assert self.cal_session is not None
-            submit(
-                cal_row, "calibration of the kinematics", got_calibration, tasks.fit_calibration,
-                self.cal_session, truth[0], truth[1],
+            add(
+                cal_row, "calibration of the kinematics", 0.0, got_calibration,
+                tasks.fit_calibration, self.cal_session, truth[0], truth[1],
             )  # fmt: skip
 
         cal_row = len(self.sessions)
         if self.cal_session is not None:
-            submit(cal_row, "ground truth", cal_truth, ground_truth, self.cal_session, self.camera)
+            cost = _counts(self.cal_session)[2] * FRAME_COST
+            add(cal_row, "ground truth", cost, cal_truth, ground_truth, self.cal_session,
+                self.camera)  # fmt: skip
         for i, folder in enumerate(self.sessions):
-            submit(i, "ground truth", got_truth(i), ground_truth, folder, self.camera)
-        # with workers, every session's costly tasks (a shared result) before the quick ones,
-        # so no worker is left with a long one at the end; in this process, session by
-        # session, which decodes each log once (tasks.session_input keeps the last ones)
-        inline = isinstance(ex, InlineExecutor)
-        for shared in (None,) if inline else (True, False):
-            for i in range(len(self.sessions)):
-                if shared is not False:  # (costly: with the shared results)
-                    for od in self._slam_inputs:
-                        submit(
-                            i, f"SLAM from {od}", slam_runs(i, od), tasks.run_slam_input,
-                            self.sessions[i], od, self._slam,
-                        )  # fmt: skip
-                method_tasks(i, calibrated=False, shared=shared)
-                if self.cal_session is None:  # the calibrated method (if asked) says it has none
-                    method_tasks(i, calibrated=True, shared=shared)
-        for i, folder in enumerate(self.sessions):
-            for m in self.models:
-                submit(i, f"model {m.name}", outcomes(i), tasks.run_model, folder, m)
-        while pending:
-            fut, row, what, then = finished.get()
-            pending -= 1
-            value = fut.result()  # a task's exception is raised here, with its traceback
-            done(row, what)
-            then(value)
-        assert all(r is not None for r in results)
+            cost = states[i].frames * FRAME_COST
+            add(i, "ground truth", cost, got_truth(i), ground_truth, folder, self.camera)
+            method_tasks(i, calibrated=False)
+            if self.cal_session is None:  # the calibrated method (if asked) says it has none
+                method_tasks(i, calibrated=True)
+            for od in self._slam_inputs if self._slam else []:
+                if od not in self.methods:  # else it waits for the table's trajectory
+                    for m in self._slam:
+                        slam_task(i, od, m, None)
+            for model in self.models:
+                add(i, f"model {model.name}", states[i].cost(0.0), outcomes(i), tasks.run_model,
+                    folder, model)  # fmt: skip
+        pump()
+        while running:
+            fut, task = finished.get()
+            running -= 1
+            timed = fut.result()  # a task's exception is raised here, with its traceback
+            self.times.append(TaskTime(names[task.row], task.what, timed.cpu_s, timed.wall_s))
+            done(task.row, task.what)
+            task.then(timed.value)
+            pump()
+        assert not ready and all(r is not None for r in results)
         return [r for r in results if r is not None]
+
+
+def _counts(folder: Path) -> tuple[int, int, int]:
+    """(LiDAR scans, records, frames) of the session: what its tasks' costs scale with."""
+    c = read_manifest(folder).counts
+    return c.lidar_scans, c.records, c.frames
+
+
+def capacity(ex: Executor) -> int:
+    """How many tasks ``ex`` runs at once (a Dask cluster's threads, asked each time: it may
+    grow or shrink)."""
+    if isinstance(ex, InlineExecutor):
+        return 1
+    if isinstance(ex, _Pool):
+        return ex.workers
+    client = getattr(ex, "_client", None)  # distributed's ClientExecutor
+    return max(1, sum(client.nthreads().values())) if client is not None else 1

@@ -51,7 +51,7 @@ class SlamRun:
     odometry: str
     trajectory: Trajectory | None
     skipped: str | None = None
-    cpu_s: float = 0.0  # this process's CPU time for the run, its odometry included
+    cpu_s: float = 0.0  # this process's CPU time for the SLAM run (its odometry's not)
 
 
 @dataclass(frozen=True)
@@ -82,13 +82,20 @@ class SlamSection:
                     "odometry_ate_rmse_m": r.odometry_ate_m,
                     "map_in_reference": r.map.in_reference if r.map else None,
                     "reference_in_map": r.map.reference_in if r.map else None,
-                    "cpu_s": r.cpu_s,
                     "skipped": r.skipped,
                 }
                 for r in self.rows
             ],
             "maps": self.maps.to_json(relative_to) if self.maps else None,
         }
+
+    def timings(self) -> list[dict[str, object]]:
+        """The runs' CPU seconds (station.report.timings: not results)."""
+        return [
+            {"method": r.method, "odometry": r.odometry, "cpu_s": r.cpu_s}
+            for r in self.rows
+            if r.cpu_s is not None
+        ]
 
 
 def slam_methods(names: list[str]) -> list[str]:
@@ -101,25 +108,27 @@ def fed_inputs() -> list[str]:
     return [od for od, _ in INPUTS if od != "none"]
 
 
-def run_input(data: OdometryInput, odometry: str, methods: list[str]) -> list[SlamRun]:
-    """Each of ``methods`` with its guesses from ``odometry``; [] for a session without scans."""
+def run_input(
+    data: OdometryInput, odometry: str, method: str, trajectory: Trajectory | None = None
+) -> list[SlamRun]:
+    """``method`` with its guesses from ``odometry`` (its ``trajectory`` when the report's
+    table has it, else run here); [] for a session without scans."""
     from station.lidar.odometry import interpolate, rebase
+    from station.odometry.registry import get_method
     from station.odometry.slam_methods import SlamParams, slam_result
 
     if not data.scans:
         return []
-    runs = []
-    for m in methods:
-        t0 = time.process_time()
-        try:
-            with warnings.catch_warnings():
-                warnings.simplefilter("ignore", OdometryWarning)  # the odometry's own table says
-                res = slam_result(data, SLAM_METHODS[m], SlamParams(odometry=odometry))
-            traj = rebase(interpolate(res.trajectory, data.t_ns))
-            runs.append(SlamRun(m, odometry, traj, cpu_s=time.process_time() - t0))
-        except OdometryError as e:
-            runs.append(SlamRun(m, odometry, None, skipped=str(e)))
-    return runs
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", OdometryWarning)  # the odometry's own table says
+            odom = get_method(odometry).run(data) if trajectory is None else trajectory
+            t0 = time.process_time()
+            res = slam_result(data, SLAM_METHODS[method], SlamParams(odometry=odometry), odom)
+        traj = rebase(interpolate(res.trajectory, data.t_ns))
+        return [SlamRun(method, odometry, traj, cpu_s=time.process_time() - t0)]
+    except OdometryError as e:
+        return [SlamRun(method, odometry, None, skipped=str(e))]
 
 
 def _label(method: str, odometry: str) -> str:

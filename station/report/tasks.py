@@ -17,8 +17,10 @@ tasks of one session on the same worker decode its log once.
 from __future__ import annotations
 
 import threading
+import time
 import warnings
 from collections import OrderedDict
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, NamedTuple
@@ -32,6 +34,7 @@ from station.odometry.registry import fitted_method
 from station.odometry.source import OdometryError, OdometryInput, load_session
 from station.odometry.tracks import OdometryWarning
 from station.report.collect import MethodResult, SessionResult, Truth, evaluate_both, params_dict
+from station.report.html import session_html
 from station.report.maps import MapSection, session_maps
 from station.report.slam_section import SlamRun, build_section, run_input
 
@@ -156,11 +159,26 @@ def draw_maps(
     return session_maps(data.scans, data.scan_t_ns, reference, reference_source, sources, out)
 
 
-def run_slam_input(folder: Path, odometry: str, methods: list[str]) -> list[SlamRun]:
-    """The SLAM methods fed by one odometry input (the report's SLAM experiment)."""
+def run_slam_input(
+    folder: Path, odometry: str, method: str, trajectory: Trajectory | None
+) -> list[SlamRun]:
+    """One SLAM method fed by one odometry input (the report's SLAM experiment)."""
     data = session_input(folder)
     with _lock:
-        return run_input(data, odometry, methods)
+        return run_input(data, odometry, method, trajectory)
+
+
+class Timed(NamedTuple):
+    value: Any
+    cpu_s: float  # the task's CPU time in the process that ran it
+    wall_s: float
+
+
+def timed(fn: Callable[..., Any], /, *args: Any) -> Timed:
+    """``fn(*args)`` with its CPU and wall time (timings.json: where the time goes)."""
+    t0, c0 = time.perf_counter(), time.process_time()
+    value = fn(*args)
+    return Timed(value, time.process_time() - c0, time.perf_counter() - t0)
 
 
 def finish_session(
@@ -212,4 +230,6 @@ def finish_session(
         res.slam = build_section(
             data.scans, data.scan_t_ns, gt, gt_source, own + slam_runs, alone, out / "slam-maps"
         )
+    # the figures are drawn here, on a worker, not one session after another at the end
+    res.html = session_html(res)
     return res
