@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import asyncio
 import contextlib
 import logging
 import sys
@@ -14,7 +13,6 @@ from robot.config import Config, ConfigError, load_config
 from robot.drive_source import DRIVE_CHOICES
 from shared import __version__
 from shared.errors import exit_code_for
-from shared.keys import KeyFileError
 
 DEFAULT_CONFIG = Path("/etc/robotd/robotd.toml")
 
@@ -114,6 +112,8 @@ def cmd_run(args: argparse.Namespace) -> int:
 
             public, _secret = robot_keys(cfg)
             extra.append(KeyServer(public, srv.bind, srv.key_port, srv.max_peers).serve)
+    import asyncio  # here: `robotd simulate` (many runs a test) need not pay for it
+
     return asyncio.run(
         daemon.run(record_label=args.record, duration_s=args.duration, drive=drive, extra=extra)
     )
@@ -121,7 +121,14 @@ def cmd_run(args: argparse.Namespace) -> int:
 
 def cmd_keys(args: argparse.Namespace) -> int:
     from shared.atomic import write_atomic
-    from shared.keys import fingerprint, holds_secret, init_keys, load_public, public_key_file
+    from shared.keys import (
+        KeyFileError,
+        fingerprint,
+        holds_secret,
+        init_keys,
+        load_public,
+        public_key_file,
+    )
 
     cfg = _config(args)
     if args.keys_command == "init":

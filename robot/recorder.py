@@ -66,6 +66,14 @@ def free_mb(path: Path) -> float:
     return shutil.disk_usage(path).free / 1e6
 
 
+#: statvfs costs about as much as encoding a record, so the recorder asks the file system
+#: again only when this much was written since it last answered, a second went by, or what
+#: it said, less what was written since, is within this much of the floor (stop_free_mb);
+#: anything else filling the disk in between still ends in ENOSPC, closed cleanly
+FREE_RECHECK_BYTES = 1_000_000
+FREE_RECHECK_NS = 1_000_000_000
+
+
 def new_session_id(label: str) -> str:
     stamp = dt.datetime.now(dt.UTC).strftime("%Y%m%dT%H%M%SZ")
     slug = "".join(c if c.isalnum() or c in "-_" else "-" for c in label.strip())[:32].strip("-")
@@ -103,6 +111,9 @@ class SessionRecorder:
             self._truth_size = os.write(self._truth_fd, SIM_TRUTH_HEADER.encode())
         self._auto_sync = auto_sync
         self._last_sync_ns = time.monotonic_ns()
+        self._free_mb = free_mb(folder)
+        self._free_at_ns = self._last_sync_ns
+        self._written = 0  # bytes since the file system last said how much is free
         self._lock = threading.RLock()
         self.closed = False
 
@@ -162,7 +173,7 @@ class SessionRecorder:
         if self.closed:
             raise SessionError("session is closed")
         body = encode_record(record)
-        if free_mb(self.folder) - len(body) / 1e6 < self.limits.stop_free_mb:
+        if self._free_now_mb() - len(body) / 1e6 < self.limits.stop_free_mb:
             self.close("disk_full", record.t_ns)
             raise DiskFull(f"disk nearly full ({free_mb(self.folder):.1f} MB free): session closed")
         truth_size = self._truth_size
@@ -181,6 +192,7 @@ class SessionRecorder:
                 self.close("disk_full", record.t_ns)
                 raise DiskFull(f"disk full while writing a record: session closed ({e})") from None
             raise
+        self._written += n + self._truth_size - truth_size
         c = self.manifest.counts
         c.records += 1
         c.bytes += n
@@ -192,6 +204,19 @@ class SessionRecorder:
         due = time.monotonic_ns() - self._last_sync_ns >= self.limits.durable_interval_ns
         if self._auto_sync and due:
             self.sync()
+
+    def _free_now_mb(self) -> float:
+        """The free space (MB): as the file system last said, less what was written since."""
+        now = time.monotonic_ns()
+        free = self._free_mb - self._written / 1e6
+        if (
+            self._written >= FREE_RECHECK_BYTES
+            or now - self._free_at_ns >= FREE_RECHECK_NS
+            or free - FREE_RECHECK_BYTES / 1e6 < self.limits.stop_free_mb
+        ):
+            self._free_mb, self._free_at_ns, self._written = free_mb(self.folder), now, 0
+            free = self._free_mb
+        return free
 
     def sync(self) -> None:
         """Make everything written so far durable, then say so in the manifest.

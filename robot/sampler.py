@@ -60,7 +60,9 @@ class _Stream:
     def value_at(self, t: int) -> tuple[int, list[float]] | None:
         """(capture time of the nearest raw sample, value interpolated at t)."""
         ts, vs = self.t, self.v
-        if self._prev_t is not None and self._prev_v is not None:
+        # the last sample handed over is needed only up to the first one not yet handed
+        # over (at it too: interpolating there is not bit for bit the sample itself)
+        if self._prev_t is not None and self._prev_v is not None and not (len(ts) and t > ts[0]):
             ts = np.concatenate([[self._prev_t], ts])
             vs = np.concatenate([self._prev_v[None, :], vs])
         return reading_at(ts, vs, t)

@@ -7,8 +7,7 @@ clock differs. Drive commands are sent at ``COMMAND_HZ``, as the station sends t
 from __future__ import annotations
 
 from pathlib import Path
-
-from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
+from typing import TYPE_CHECKING, Any
 
 from robot.arbiter import DriveArbiter
 from robot.clock import VirtualClock
@@ -20,6 +19,9 @@ from robot.rig import build_rig
 from shared.defaults import COMMAND_PERIOD_NS
 from shared.records import Record
 from shared.session import Manifest
+
+if TYPE_CHECKING:
+    from rich.progress import Progress
 
 START_NS = 1_000_000_000
 
@@ -66,13 +68,32 @@ def simulate(
     return recorder.manifest
 
 
-def _progress_bar(progress: bool) -> Progress:
+class _Quiet:
+    """No bar (``-q``), and no import of rich for it (1.5 % of a 600 s simulation's CPU)."""
+
+    def __enter__(self) -> _Quiet:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        return None
+
+    def add_task(self, *_args: Any, **_kw: Any) -> Any:
+        return 0
+
+    def update(self, *_args: Any, **_kw: Any) -> None:
+        return None
+
+
+def _progress_bar(progress: bool) -> Progress | _Quiet:
+    if not progress:
+        return _Quiet()
+    from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
+
     return Progress(
         TextColumn("simulating"),
         BarColumn(),
         TextColumn("{task.completed}/{task.total} records"),
         TimeRemainingColumn(),
-        disable=not progress,
     )
 
 
