@@ -16,12 +16,17 @@ serial run's (results.json, the TUM files, the maps, the report: all but the
 timings, which are not results; station.report.timings). Goal: one hour with
 every method under 60 s on two cores.
 
-    python bench/process.py [--minutes 60] [--sessions 6] [--workers 2]
+It then shows where the first run's CPU time went, per kind of task (the
+tasks' own CPU times, from timings.json).
+
+    python bench/process.py [--minutes 60] [--sessions 6] [--workers 2] [--methods A,B]
+        [--runs serial,pool,dask]
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import subprocess
 import sys
@@ -29,6 +34,7 @@ import tempfile
 import threading
 import time
 from pathlib import Path
+from typing import Any
 
 import psutil
 from rich.console import Console
@@ -37,7 +43,7 @@ from rich.table import Table
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from station.report.timings import comparable_outputs  # noqa: E402
+from station.report.timings import TIMINGS, comparable_outputs  # noqa: E402
 
 ENV = {**os.environ, "PYTHONPATH": str(REPO)}
 
@@ -93,6 +99,7 @@ class PeakMemory:
 
 
 def process(sessions: list[Path], out: Path, extra: list[str], watch: list[int]) -> tuple:
+    load = os.getloadavg()[0]
     t0 = time.perf_counter()
     proc = subprocess.Popen(
         [sys.executable, "-m", "station.cli", "process", *map(str, sessions), "-o", str(out),
@@ -105,7 +112,26 @@ def process(sessions: list[Path], out: Path, extra: list[str], watch: list[int])
     peaks, cpu = mem.stop()
     if proc.returncode != 0:
         raise SystemExit(f"station process {' '.join(extra)} failed:\n{err}")
-    return wall, peaks, cpu
+    tasks = json.loads((out / TIMINGS).read_text())["tasks"]
+    return wall, peaks, cpu, tasks, (load, os.getloadavg()[0])
+
+
+def kind(what: str) -> str:
+    """A task's kind: "slam-rbpf from imu" -> "slam-rbpf (the experiment)"."""
+    return f"{what.split(' from ')[0]} (the experiment)" if " from " in what else what
+
+
+def where_the_time_goes(tasks: list[dict[str, Any]]) -> Table:
+    by: dict[str, list[float]] = {}
+    for t in tasks:
+        by.setdefault(kind(t["what"]), []).append(t["cpu_s"])
+    total = sum(sum(v) for v in by.values())
+    table = Table(title="where the serial run's CPU time goes (timings.json), per kind of task")
+    for col in ("task", "tasks", "CPU (s)", "share", "longest (s)"):
+        table.add_column(col)
+    for name, v in sorted(by.items(), key=lambda kv: -sum(kv[1])):
+        table.add_row(name, str(len(v)), f"{sum(v):.1f}", f"{sum(v) / total:.0%}", f"{max(v):.1f}")
+    return table
 
 
 def main() -> None:
@@ -114,7 +140,17 @@ def main() -> None:
     ap.add_argument("--sessions", type=int, default=6)
     ap.add_argument("--workers", type=int, default=len(os.sched_getaffinity(0)))
     ap.add_argument("--keep", type=Path, help="simulate into (and reuse) this folder")
+    ap.add_argument(
+        "--methods",
+        help="only these (station process --methods); the issue's time had "
+        "rotary,optical,imu,rotary+gyro,optical+gyro,ekf,calibrated,icp,generalized",
+    )
+    ap.add_argument(
+        "--runs", default="serial,pool,dask", help="which of serial,pool,dask (default: all)"
+    )
     args = ap.parse_args()
+    methods = ["--methods", args.methods] if args.methods else []
+    which = args.runs.split(",")
     from distributed import LocalCluster
 
     console = Console(width=130)
@@ -131,37 +167,54 @@ def main() -> None:
             f"{time.perf_counter() - t0:.0f} s"
         )
         runs: dict[str, tuple] = {}
-        runs["serial (--workers 1)"] = process(
-            sessions, Path(tmp) / "serial", ["--workers", "1"], []
-        )
-        runs[f"local pool (--workers {args.workers})"] = process(
-            sessions, Path(tmp) / "pool", ["--workers", str(args.workers)], []
-        )
-        with LocalCluster(
-            n_workers=2, threads_per_worker=1, processes=True, host="127.0.0.1",
-            dashboard_address=None,
-        ) as cluster:  # fmt: skip
-            workers = [w.pid for w in psutil.Process().children(recursive=True)]
-            runs["Dask LocalCluster (2 workers)"] = process(
-                sessions, Path(tmp) / "dask", ["--scheduler", cluster.scheduler_address], workers
+        folders = {}
+        if "serial" in which:
+            name = "serial (--workers 1)"
+            runs[name] = process(sessions, Path(tmp) / "serial", ["--workers", "1", *methods], [])
+            folders[name] = "serial"
+        if "pool" in which:
+            name = f"local pool (--workers {args.workers})"
+            runs[name] = process(
+                sessions, Path(tmp) / "pool", ["--workers", str(args.workers), *methods], []
             )
-        base = comparable_outputs(Path(tmp) / "serial")
-        same = {
-            name: comparable_outputs(Path(tmp) / folder) == base
-            for name, folder in zip(runs, ("serial", "pool", "dask"), strict=True)
-        }
-    serial = runs["serial (--workers 1)"][0]
+            folders[name] = "pool"
+        if "dask" in which:
+            with LocalCluster(
+                n_workers=2, threads_per_worker=1, processes=True, host="127.0.0.1",
+                dashboard_address=None,
+            ) as cluster:  # fmt: skip
+                workers = [w.pid for w in psutil.Process().children(recursive=True)]
+                name = "Dask LocalCluster (2 workers)"
+                runs[name] = process(
+                    sessions, Path(tmp) / "dask",
+                    ["--scheduler", cluster.scheduler_address, *methods], workers,
+                )  # fmt: skip
+                folders[name] = "dask"
+        first = next(iter(folders.values()))
+        base = comparable_outputs(Path(tmp) / first)
+        same = {name: comparable_outputs(Path(tmp) / f) == base for name, f in folders.items()}
+    ref = next(iter(runs.values()))[0]
+    what = "every method" if not args.methods else args.methods
     table = Table(
-        title=f"station process, every method, {args.minutes:.0f} min in {args.sessions} sessions"
+        title=f"station process, {what}, {args.minutes:g} min in {args.sessions} sessions"
     )
-    cols = ("run", "wall (s)", "speed-up", "CPU, all processes (s)", "peak memory per process (MB)")
-    for col in (*cols, "= serial"):
+    cols = (
+        "run", "wall (s)", "speed-up", "CPU, all processes (s)", "tasks' CPU, own, in process (s)",
+        "longest task (s)", "peak memory per process (MB)", f"= {first}", "load before, after",
+    )  # fmt: skip
+    for col in cols:
         table.add_column(col)
-    for name, (wall, peaks, cpu) in runs.items():
+    for name, (wall, peaks, cpu, tasks, load) in runs.items():
         mem = ", ".join(f"{mb:.0f}" for _n, mb in sorted(peaks.values(), key=lambda v: -v[1]))
-        row = (name, f"{wall:.1f}", f"{serial / wall:.2f}x", f"{cpu:.1f}", mem, str(same[name]))
-        table.add_row(*row)
+        task_cpu = [t["cpu_s"] for t in tasks]
+        in_process = sum(t["process_cpu_s"] for t in tasks)
+        table.add_row(
+            name, f"{wall:.1f}", f"{ref / wall:.2f}x", f"{cpu:.1f}",
+            f"{sum(task_cpu):.1f}, {in_process:.1f}",
+            f"{max(task_cpu):.1f}", mem, str(same[name]), f"{load[0]:.1f}, {load[1]:.1f}",
+        )  # fmt: skip
     console.print(table)
+    console.print(where_the_time_goes(next(iter(runs.values()))[3]))
     console.print(
         f"goal: under 60 s for an hour with every method on this machine "
         f"({len(os.sched_getaffinity(0))} cores, load {os.getloadavg()[0]:.1f} now)"

@@ -158,7 +158,8 @@ class TaskTime:
 
     row: str
     what: str
-    cpu_s: float
+    cpu_s: float  # the task's own (its thread's)
+    process_cpu_s: float  # its process's meanwhile
     wall_s: float
 
 
@@ -331,7 +332,8 @@ class Processing:
             fut, task = finished.get()
             running -= 1
             timed = fut.result()  # a task's exception is raised here, with its traceback
-            self.times.append(TaskTime(names[task.row], task.what, timed.cpu_s, timed.wall_s))
+            times = (timed.cpu_s, timed.process_cpu_s, timed.wall_s)
+            self.times.append(TaskTime(names[task.row], task.what, *times))
             done(task.row, task.what)
             task.then(timed.value)
             pump()

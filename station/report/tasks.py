@@ -170,15 +170,17 @@ def run_slam_input(
 
 class Timed(NamedTuple):
     value: Any
-    cpu_s: float  # the task's CPU time in the process that ran it
+    cpu_s: float  # the task's own CPU time (its thread's)
+    process_cpu_s: float  # its process's meanwhile (a Dask worker's own threads too)
     wall_s: float
 
 
 def timed(fn: Callable[..., Any], /, *args: Any) -> Timed:
     """``fn(*args)`` with its CPU and wall time (timings.json: where the time goes)."""
-    t0, c0 = time.perf_counter(), time.process_time()
+    t0, c0, p0 = time.perf_counter(), time.thread_time(), time.process_time()
     value = fn(*args)
-    return Timed(value, time.process_time() - c0, time.perf_counter() - t0)
+    cpu, process = time.thread_time() - c0, time.process_time() - p0
+    return Timed(value, cpu, process, time.perf_counter() - t0)
 
 
 def finish_session(
