@@ -11,12 +11,16 @@ executor, one of three:
   ``concurrent.futures`` face (``Client.get_executor``). Its workers need
   odomlab installed and the session and output folders at the same paths.
 
-The driver (:class:`Processing`) submits every task whose inputs exist and
-the rest as results arrive: per session its ground truth, a task per group of
-methods (``tasks.method_groups``), one per model, then one that evaluates and
-draws the maps; the calibrated kinematics wait for the fit on the calibration
-session's ground truth. It assembles the results in the sessions' and the
-registry's order, so any executor gives the same results as the serial one.
+The driver (:class:`Processing`) keeps the tasks whose inputs exist in a
+queue and hands the executor one more than it has workers: the task on the
+longest chain first (:data:`SCAN_COST`), so no worker is left with a long one
+at the end. Per session: its ground truth, a task per group of methods
+(``tasks.method_groups``), one per model, one per run of the report's SLAM
+experiment (fed by the table's trajectory of its odometry input, when the
+table has it), then one that evaluates, draws the maps and the figures; the
+calibrated kinematics wait for the fit on the calibration session's ground
+truth. It assembles the results in the sessions' and the registry's order,
+so any executor gives the same results as the serial one.
 """
 
 from __future__ import annotations
@@ -354,5 +358,5 @@ def capacity(ex: Executor) -> int:
         return 1
     if isinstance(ex, _Pool):
         return ex.workers
-    client = getattr(ex, "_client", None)  # distributed's ClientExecutor
+    client = getattr(ex, "_client", None)  # (where distributed's ClientExecutor keeps it)
     return max(1, sum(client.nthreads().values())) if client is not None else 1

@@ -51,7 +51,7 @@ class SlamRun:
     odometry: str
     trajectory: Trajectory | None
     skipped: str | None = None
-    cpu_s: float = 0.0  # this process's CPU time for the SLAM run (its odometry's not)
+    cpu_s: float = 0.0  # the SLAM run's CPU time, its thread's (its odometry's not)
 
 
 @dataclass(frozen=True)
@@ -123,10 +123,10 @@ def run_input(
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", OdometryWarning)  # the odometry's own table says
             odom = get_method(odometry).run(data) if trajectory is None else trajectory
-            t0 = time.process_time()
+            t0 = time.thread_time()
             res = slam_result(data, SLAM_METHODS[method], SlamParams(odometry=odometry), odom)
         traj = rebase(interpolate(res.trajectory, data.t_ns))
-        return [SlamRun(method, odometry, traj, cpu_s=time.process_time() - t0)]
+        return [SlamRun(method, odometry, traj, cpu_s=time.thread_time() - t0)]
     except OdometryError as e:
         return [SlamRun(method, odometry, None, skipped=str(e))]
 
