@@ -2,21 +2,26 @@
 
 Each particle carries a pose, its path and its own map (a copy-on-write
 :class:`~station.slam.tiles.TileMap`). At every map update (the robot moved
-``update_m`` or turned ``update_deg`` since the last one, as GMapping's
-linearUpdate / angularUpdate):
+``update_m`` or turned ``update_deg`` since the last one, or ``update_s``
+passed, as GMapping's linearUpdate / angularUpdate / temporalUpdate):
 
-1. proposal: the odometry step (the front end's, which comes from the chosen
-   odometry method) is applied with noise drawn around it, then refined by
-   scan matching against the particle's *own* map: a hill climb over
-   (x, y, theta) on the scan's likelihood, all candidate poses of a step
-   scored at once (numpy), with steps halving;
-2. weight: the scan's likelihood at the matched pose (each end point scored
-   by the map's blurred occupancy there, as a likelihood field), times the
-   particle's previous weight;
-3. resampling (low variance) only when the effective number of particles
+1. the step: the odometry's (the front end's, which comes from the chosen
+   odometry method), checked against the leading particle's map: a hill
+   climb from it and from constant velocity, and from the best poses of a
+   grid search within 2.5 m and 20 degrees; a searched pose replaces it
+   only when it scores clearly better (the front end's wrong steps in
+   corridors are a metre or two long, beyond the hill climb's basin);
+2. proposal: each particle draws its step around that one (GMapping's
+   motion noise) and refines it by scan matching against its *own* map: a
+   hill climb over (x, y, theta) on the scan's likelihood, all candidate
+   poses of a step scored at once (numpy), with steps halving;
+3. weight: the scan's likelihood at the matched pose (each end point scored
+   by the map's likelihood field there: on a wall, next to one, in unknown
+   space, in space seen free), tempered, times the particle's previous weight;
+4. resampling (low variance) only when the effective number of particles
    ``1 / sum(w^2)`` falls below half of them; children share their parent's
    map tiles until they write;
-4. each particle's map integrates the scan at its pose.
+5. each particle's map integrates the scan at its pose.
 
 The result is the path of the particle with the highest weight at the end.
 """
@@ -40,6 +45,16 @@ RES = 0.05
 MATCH_POINTS = 60  # end points the likelihood is scored on (every n-th beam)
 MAX_RANGE = 15.0  # m: beams longer than this neither map nor match (GMapping's maxUrange)
 MARGIN_M = 0.5  # around a scan's dense patch
+LL_NEAR, LL_UNKNOWN, LL_FREE = -0.7, -2.0, -3.5  # log-likelihood of an end point (on a wall: 0)
+SEARCH_M = 2.5  # the step's search: translations within this of the odometry's (m)
+SEARCH_CELL = 4  # ... on a grid of this many cells (20 cm)
+SEARCH_DEG = 20.0  # ... headings within this (deg) in SEARCH_STEP_DEG steps
+SEARCH_STEP_DEG = 2.0
+# a searched pose replaces the odometry's when its mean log-likelihood per point is
+# better by STEP_TIE + STEP_PER_M per metre between them: corridors and rows of doors
+# repeat every metre or two, and a map slightly off prefers a repeat by a few hundredths
+STEP_TIE = 0.1
+STEP_PER_M = 0.1
 
 
 @dataclass
@@ -72,25 +87,31 @@ class _Local:
     lands in it too (a beam leaving it is cut at its edge).
     """
 
-    def __init__(self, tm: TileMap, guess: Pose, pts: FloatArray) -> None:
+    def __init__(self, tm: TileMap, guess: Pose, pts: FloatArray, margin: float = MARGIN_M) -> None:
         c, s = math.cos(guess[2]), math.sin(guess[2])
         wx = guess[0] + c * pts[:, 0] - s * pts[:, 1]
         wy = guess[1] + s * pts[:, 0] + c * pts[:, 1]
-        m = int(MARGIN_M / RES)
+        m = int(margin / RES)
         self.x0 = math.floor(min(wx.min(), guess[0]) / RES) - m
         self.y0 = math.floor(min(wy.min(), guess[1]) / RES) - m
         self.w = math.floor(max(wx.max(), guess[0]) / RES) + m - self.x0
         self.h = math.floor(max(wy.max(), guess[1]) / RES) + m - self.y0
         self.tm = tm
         self.lo = tm.patch(self.x0, self.y0, self.w, self.h)
-        occ = (self.lo > 0).astype(np.float32)
+        occ = self.lo > 0
         near = occ.copy()  # 3 x 3 maximum by shifted slices (separable)
-        near[1:] = np.maximum(near[1:], occ[:-1])
-        near[:-1] = np.maximum(near[:-1], occ[1:])
+        near[1:] |= occ[:-1]
+        near[:-1] |= occ[1:]
         row = near.copy()
-        near[:, 1:] = np.maximum(near[:, 1:], row[:, :-1])
-        near[:, :-1] = np.maximum(near[:, :-1], row[:, 1:])
-        self.logf = np.log(0.05 + np.maximum(occ, 0.5 * near))
+        near[:, 1:] |= row[:, :-1]
+        near[:, :-1] |= row[:, 1:]
+        # an end point in space the map has seen free contradicts it; one in unknown
+        # space (a new room) only fails to confirm it
+        f = np.where(self.lo < 0, np.float32(LL_FREE), np.float32(LL_UNKNOWN))
+        f[near] = LL_NEAR
+        f[occ] = 0.0
+        self.logf = f
+        self.upper: np.ndarray | None = None  # the search's coarse field, when it runs
 
     def cells(self, x: FloatArray, y: FloatArray) -> tuple[np.ndarray, np.ndarray]:
         # minimum / maximum in place: np.clip's wrapper costs more than the work here
@@ -102,14 +123,18 @@ class _Local:
         np.minimum(np.maximum(iy, 0, out=iy), self.h - 1, out=iy)
         return ix, iy
 
-    def score(self, poses: FloatArray, pts: FloatArray) -> FloatArray:
-        """Log-likelihood of ``pts`` (sensor frame) at each of ``poses`` (k x 3)."""
+    def values(self, poses: FloatArray, pts: FloatArray) -> FloatArray:
+        """The field at ``pts`` (sensor frame) placed at each of ``poses`` (k x 3): k x n."""
         c, s = np.cos(poses[:, 2])[:, None], np.sin(poses[:, 2])[:, None]
         ix, iy = self.cells(
             poses[:, 0:1] + c * pts[:, 0] - s * pts[:, 1],
             poses[:, 1:2] + s * pts[:, 0] + c * pts[:, 1],
         )
-        return np.asarray(self.logf.ravel()[iy * self.w + ix].sum(axis=1), dtype=np.float64)
+        return np.asarray(self.logf.ravel()[iy * self.w + ix])
+
+    def score(self, poses: FloatArray, pts: FloatArray) -> FloatArray:
+        """Log-likelihood of ``pts`` (sensor frame) at each of ``poses`` (k x 3)."""
+        return np.asarray(self.values(poses, pts).sum(axis=1), dtype=np.float64)
 
     def integrate(self, pose: Pose, pts: FloatArray) -> None:
         """The scan at ``pose`` into the map: cells along beams free, end cells occupied."""
@@ -149,6 +174,75 @@ def _hill_climb(fld: _Local, start: Pose, pts: FloatArray) -> tuple[Pose, float]
     return (float(best[0]), float(best[1]), float(best[2])), best_s
 
 
+def _search(fld: _Local, guess: Pose, pts: FloatArray) -> list[Pose]:
+    """Starts for the hill climb from a grid search of poses around ``guess``.
+
+    Headings within ``SEARCH_DEG`` in ``SEARCH_STEP_DEG`` steps, translations within
+    ``SEARCH_M`` on a grid of ``SEARCH_CELL`` cells, each pose scored on the
+    field's maximum over the grid's block (an upper bound of the poses the
+    hill climb can reach from it, as real-time correlative scan matching's
+    coarse level). The best poses apart from each other are kept.
+    """
+    if fld.upper is None:
+        from scipy.ndimage import maximum_filter
+
+        fld.upper = maximum_filter(fld.logf, size=SEARCH_CELL + 1)
+    n = int(SEARCH_M / (SEARCH_CELL * RES))
+    off = np.arange(-n, n + 1) * SEARCH_CELL
+    heads = guess[2] + np.radians(np.arange(-SEARCH_DEG, SEARCH_DEG + 1e-9, SEARCH_STEP_DEG))
+    c, s = np.cos(heads)[:, None], np.sin(heads)[:, None]
+    ix = np.floor((guess[0] + c * pts[:, 0] - s * pts[:, 1]) / RES).astype(np.intp) - fld.x0
+    iy = np.floor((guess[1] + s * pts[:, 0] + c * pts[:, 1]) / RES).astype(np.intp) - fld.y0
+    gx = np.clip(ix[:, :, None] + off, 0, fld.w - 1)  # headings x points x offsets
+    gy = np.clip(iy[:, :, None] + off, 0, fld.h - 1)
+    tot = fld.upper[gy[:, :, :, None], gx[:, :, None, :]].sum(axis=1)  # heading, dy, dx
+    found: list[tuple[int, int, int]] = []
+    for flat in np.argsort(-tot, axis=None)[:200]:
+        k, a, b = (int(v) for v in np.unravel_index(int(flat), tot.shape))
+        if all(abs(k - k2) > 1 or abs(a - a2) > 1 or abs(b - b2) > 1 for k2, a2, b2 in found):
+            found.append((k, a, b))
+        if len(found) == 4:
+            break
+    return [
+        (guess[0] + off[b] * RES, guess[1] + off[a] * RES, float(heads[k])) for k, a, b in found
+    ]
+
+
+def _robust_step(
+    lead: Particle, step: Pose, pts: FloatArray, sub: FloatArray, cv: Pose | None
+) -> Pose:
+    """The odometry step, corrected by matching against the leading particle's map.
+
+    The hill climb's basin is some tens of centimetres; a front end that
+    lands a corridor's step a metre off (zero motion fits a scan-to-scan
+    match as well as the true step) or turned round is beyond it, though
+    the map, which has seen more than the last scan, tells them apart.
+    A searched pose replaces the odometry's only when it scores
+    ``STEP_TIE`` per point better, so where the map cannot tell (a corridor
+    seen for the first time) the odometry decides, as in GMapping.
+    """
+    guess = _compose(lead.pose, step)
+    fld = _Local(lead.map, guess, pts, margin=SEARCH_M + MARGIN_M)
+    base, base_s = _hill_climb(fld, guess, sub)
+    best, best_s = base, base_s
+    if cv is not None:
+        # constant velocity, the filter's own last step: where the map cannot tell (a
+        # corridor) a front end may say "no motion" after the robot moved a metre
+        p, sc = _hill_climb(fld, _compose(lead.pose, cv), sub)
+        if sc > base_s:
+            base, base_s, best, best_s = p, sc, p, sc
+    # (every heading was tried too: it turned corridors round as often as it mended a turn)
+    for start in _search(fld, guess, sub):
+        p, sc = _hill_climb(fld, start, sub)
+        if sc > best_s:
+            best, best_s = p, sc
+    lead.local = fld
+    need = STEP_TIE + STEP_PER_M * math.hypot(best[0] - base[0], best[1] - base[1])
+    if best_s < base_s + need * len(sub):
+        best = base
+    return relative(lead.pose, best)
+
+
 def rbpf_slam(
     scans: list[Scan2D],
     odometry: FloatArray,
@@ -158,6 +252,9 @@ def rbpf_slam(
     update_m: float = 0.2,
     update_deg: float = 10.0,
     noise: tuple[float, float, float, float] = (0.1, 0.1, 0.1, 0.1),
+    robust: bool = True,
+    t_ns: np.ndarray | None = None,
+    update_s: float = 0.9,
     progress: Callable[[int, int], None] | None = None,
 ) -> RbpfResult:
     """Run the filter over ``scans`` with odometry poses ``odometry`` (one per scan).
@@ -179,19 +276,30 @@ def rbpf_slam(
     updates = [0]
     resamples = 0
     last_odom: Pose = start
+    last_t = 0 if t_ns is None else int(t_ns[0])
+    cv: Pose | None = None  # the last update's step, when it was one scan before
     srr, srt, str_, stt = noise
     for k in range(1, len(scans)):
         step = relative(last_odom, tuple(odometry[k]))
         dist, turn = math.hypot(step[0], step[1]), abs(step[2])
-        if dist < update_m and turn < math.radians(update_deg) and k != len(scans) - 1:
+        # GMapping's linearUpdate / angularUpdate / temporalUpdate: a dense session
+        # updates every 0.2 m or 10 deg, a keyframed log (a scan a second or more) every scan
+        recent = t_ns is None or int(t_ns[k]) - last_t < update_s * 1e9
+        if dist < update_m and turn < math.radians(update_deg) and recent and k != len(scans) - 1:
+            cv = None
             for p in ps:
                 p.path.append(_compose(p.pose, relative(last_odom, tuple(odometry[k]))))
             if progress is not None:
                 progress(k + 1, len(scans))
             continue
         last_odom = (float(odometry[k, 0]), float(odometry[k, 1]), float(odometry[k, 2]))
+        last_t = 0 if t_ns is None else int(t_ns[k])
         pts = pts_all[k]
         sub = pts[:: max(1, len(pts) // MATCH_POINTS)]
+        if len(sub) >= 10 and robust:
+            lead = max(ps, key=lambda p: p.logw)
+            step = _robust_step(lead, step, pts, sub, cv)
+        cv = step
         st = (srr * dist + srt * turn, srr * dist + srt * turn, str_ * dist + stt * turn)
         for p in ps:
             drawn = (
@@ -200,7 +308,8 @@ def rbpf_slam(
                 step[2] + rng.normal(0, st[2]),
             )
             guess = _compose(p.pose, drawn)
-            p.local = _Local(p.map, guess, pts) if len(pts) else None
+            if p.local is None:  # (the leading particle's is there from the step's search)
+                p.local = _Local(p.map, guess, pts) if len(pts) else None
             if p.local is not None and len(sub) >= 10:
                 p.pose, ll = _hill_climb(p.local, guess, sub)
                 p.logw += ll / max(len(sub), 1) * 10.0  # tempered: scans are not independent

@@ -166,7 +166,7 @@ def run_slam(
     else:
         from station.slam.rbpf import rbpf_slam
 
-        r = rbpf_slam(mapped, fp, particles=particles, seed=seed, progress=progress)
+        r = rbpf_slam(mapped, fp, particles=particles, seed=seed, t_ns=t_ns, progress=progress)
         poses = r.poses
         res.neff = [round(v, 2) for v in r.neff]
         res.resamples = r.resamples
