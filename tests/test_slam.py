@@ -252,3 +252,31 @@ def test_slam_command_writes_map_trajectory_summary_and_refuses_bad_input(tmp_pa
         assert p.returncode == 2, p.stderr
         assert len(p.stderr.strip().splitlines()) == 1 and "Traceback" not in p.stderr
     assert (out / "map.pgm").read_bytes() == before  # the good results still stand
+
+
+def test_rbpf_mends_an_odometry_step_a_metre_and_a_half_off(tmp_path: Path) -> None:
+    """A keyframed log's failure: the odometry (a front end) puts one step 1.4 m off,
+    beyond the particles' hill climb; the particle map, which saw the walls, tells."""
+    grid = _floor(tmp_path)
+    path = _loop_path()[:60]
+    scans = _world_scans(grid, path, 3)
+    t = np.array([s.t_ns for s in scans])
+    od = [tuple(path[0])]
+    for k in range(1, len(path)):
+        st = relative(tuple(path[k - 1]), tuple(path[k]))
+        if k == 30:  # one wrong step: a metre further and a metre to the left
+            st = (st[0] + 1.0, st[1] + 1.0, st[2])
+        c, s = math.cos(od[-1][2]), math.sin(od[-1][2])
+        x, y = od[-1][0] + c * st[0] - s * st[1], od[-1][1] + s * st[0] + c * st[1]
+        od.append((x, y, od[-1][2] + st[2]))
+    dr = np.array(od)
+    odo = Trajectory(t, dr[:, 0], dr[:, 1], dr[:, 2])
+    res = run_slam(scans, t, "rbpf", odometry=odo, particles=10)
+    tr = res.trajectory
+    est = np.column_stack((tr.x, tr.y, tr.theta))
+    err = _pair_errors(path, est)
+    rest = np.delete(err, 29).max()
+    print(f"rbpf pair error at the wrong step {err[29]:.3f} m, worst elsewhere {rest:.3f} m")
+    assert _pair_errors(path, dr)[29] > 1.3  # the odometry's step is wrong
+    assert err[29] < 0.1
+    assert rest < 0.1
