@@ -111,7 +111,6 @@ class _Local:
         f[near] = LL_NEAR
         f[occ] = 0.0
         self.logf = f
-        self.upper: np.ndarray | None = None  # the search's coarse field, when it runs
 
     def cells(self, x: FloatArray, y: FloatArray) -> tuple[np.ndarray, np.ndarray]:
         # minimum / maximum in place: np.clip's wrapper costs more than the work here
@@ -123,18 +122,14 @@ class _Local:
         np.minimum(np.maximum(iy, 0, out=iy), self.h - 1, out=iy)
         return ix, iy
 
-    def values(self, poses: FloatArray, pts: FloatArray) -> FloatArray:
-        """The field at ``pts`` (sensor frame) placed at each of ``poses`` (k x 3): k x n."""
+    def score(self, poses: FloatArray, pts: FloatArray) -> FloatArray:
+        """Log-likelihood of ``pts`` (sensor frame) at each of ``poses`` (k x 3)."""
         c, s = np.cos(poses[:, 2])[:, None], np.sin(poses[:, 2])[:, None]
         ix, iy = self.cells(
             poses[:, 0:1] + c * pts[:, 0] - s * pts[:, 1],
             poses[:, 1:2] + s * pts[:, 0] + c * pts[:, 1],
         )
-        return np.asarray(self.logf.ravel()[iy * self.w + ix])
-
-    def score(self, poses: FloatArray, pts: FloatArray) -> FloatArray:
-        """Log-likelihood of ``pts`` (sensor frame) at each of ``poses`` (k x 3)."""
-        return np.asarray(self.values(poses, pts).sum(axis=1), dtype=np.float64)
+        return np.asarray(self.logf.ravel()[iy * self.w + ix].sum(axis=1), dtype=np.float64)
 
     def integrate(self, pose: Pose, pts: FloatArray) -> None:
         """The scan at ``pose`` into the map: cells along beams free, end cells occupied."""
@@ -183,10 +178,9 @@ def _search(fld: _Local, guess: Pose, pts: FloatArray) -> list[Pose]:
     hill climb can reach from it, as real-time correlative scan matching's
     coarse level). The best poses apart from each other are kept.
     """
-    if fld.upper is None:
-        from scipy.ndimage import maximum_filter
+    from scipy.ndimage import maximum_filter
 
-        fld.upper = maximum_filter(fld.logf, size=SEARCH_CELL + 1)
+    upper = maximum_filter(fld.logf, size=SEARCH_CELL + 1)
     n = int(SEARCH_M / (SEARCH_CELL * RES))
     off = np.arange(-n, n + 1) * SEARCH_CELL
     heads = guess[2] + np.radians(np.arange(-SEARCH_DEG, SEARCH_DEG + 1e-9, SEARCH_STEP_DEG))
@@ -195,7 +189,7 @@ def _search(fld: _Local, guess: Pose, pts: FloatArray) -> list[Pose]:
     iy = np.floor((guess[1] + s * pts[:, 0] + c * pts[:, 1]) / RES).astype(np.intp) - fld.y0
     gx = np.clip(ix[:, :, None] + off, 0, fld.w - 1)  # headings x points x offsets
     gy = np.clip(iy[:, :, None] + off, 0, fld.h - 1)
-    tot = fld.upper[gy[:, :, :, None], gx[:, :, None, :]].sum(axis=1)  # heading, dy, dx
+    tot = upper[gy[:, :, :, None], gx[:, :, None, :]].sum(axis=1)  # heading, dy, dx
     found: list[tuple[int, int, int]] = []
     for flat in np.argsort(-tot, axis=None)[:200]:
         k, a, b = (int(v) for v in np.unravel_index(int(flat), tot.shape))
