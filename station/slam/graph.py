@@ -28,29 +28,24 @@ from dataclasses import dataclass, field
 import gtsam
 import numpy as np
 
-from station.lidar.frontend import Reference, robust_match
-from station.lidar.icp import IcpResult, Target, icp, se2_matrix, se2_params, transform
-from station.lidar.odometry import relative, voxel_means
+from station.lidar.odometry import relative
 from station.lidar.scans import FloatArray
+from station.slam.closures import (
+    ClosureParams,
+    LoopClosure,
+    Verifier,
+    candidates,
+    drift_sigmas,
+    match,
+    path_lengths,
+)
+from station.slam.edges import information, odometry_covariance, odometry_noise
 
 Pose = tuple[float, float, float]
 
-LOOP_RATIO = 0.85  # a closure's fit ratio must reach this (the front end's is 0.8)
-LOOP_SHARE = 0.5  # ... and this share of its points must lie on the submap's walls
 REJECT_M = 0.3  # a closure still off by this much after optimisation is rejected
 REJECT_DEG = 5.0
 CAUCHY_K = 1.0  # the kernel's scale, in standard deviations
-
-
-@dataclass
-class LoopClosure:
-    i: int  # older keyframe
-    j: int  # newer keyframe
-    measured: Pose  # j in i's frame
-    share: float
-    ratio: float
-    accepted: bool = True
-    planted: bool = False  # put in by a caller (a test), not found by matching
 
 
 @dataclass
@@ -73,15 +68,10 @@ def select_keyframes(poses: FloatArray, key_m: float, key_deg: float) -> list[in
     return keys
 
 
-def _noise(step: Pose, inflate: float) -> gtsam.noiseModel.Base:
-    dist = math.hypot(step[0], step[1])
-    sxy = (0.02 + 0.05 * dist) * inflate
-    sth = (math.radians(0.5) + 0.02 * abs(step[2])) * inflate
-    return gtsam.noiseModel.Diagonal.Sigmas(np.array([sxy, sxy, sth]))
-
-
-def _loop_noise() -> gtsam.noiseModel.Base:
+def _loop_noise(robust: bool) -> gtsam.noiseModel.Base:
     base = gtsam.noiseModel.Diagonal.Sigmas(np.array([0.05, 0.05, math.radians(1.0)]))
+    if not robust:
+        return base
     return gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Cauchy.Create(CAUCHY_K), base)
 
 
@@ -100,12 +90,17 @@ class PoseGraph:
         # keyframe, and reading n poses out of GTSAM each time is O(n^2) over a log
         self._est = np.zeros((64, 3))
         self._est[0] = first
+        self._var = np.zeros((64, 2))  # each odometry edge's variance: xy (trace), heading
 
-    def add_odometry(self, step: Pose, inflate: float = 1.0) -> None:
+    def add_odometry(
+        self, step: Pose, inflate: float = 1.0, info: FloatArray | None = None
+    ) -> None:
         k = self.n
-        self.graph.add(
-            gtsam.BetweenFactorPose2(k - 1, k, gtsam.Pose2(*step), _noise(step, inflate))
-        )
+        cov = odometry_covariance(step, inflate, info)
+        self.graph.add(gtsam.BetweenFactorPose2(k - 1, k, gtsam.Pose2(*step), odometry_noise(cov)))
+        if k == len(self._var):
+            self._var = np.vstack((self._var, np.zeros_like(self._var)))
+        self._var[k] = (cov[0, 0] + cov[1, 1], cov[2, 2])
         new = self.values.atPose2(k - 1).compose(gtsam.Pose2(*step))
         self.values.insert(k, new)
         if k == len(self._est):
@@ -113,9 +108,25 @@ class PoseGraph:
         self._est[k] = (new.x(), new.y(), new.theta())
         self.n += 1
 
-    def add_loop(self, c: LoopClosure) -> None:
+    def add_loop(self, c: LoopClosure, robust: bool = False) -> None:
+        """A closure's factor: plain least squares while the graph is built (a verified
+        closure must be able to pull metres of drift in; a kernel would ignore it), robust
+        in the final pass."""
         self.loops.append((c, int(self.graph.size())))
-        self.graph.add(gtsam.BetweenFactorPose2(c.i, c.j, gtsam.Pose2(*c.measured), _loop_noise()))
+        self.graph.add(self._loop_factor(c, robust))
+
+    @staticmethod
+    def _loop_factor(c: LoopClosure, robust: bool) -> gtsam.BetweenFactorPose2:
+        return gtsam.BetweenFactorPose2(c.i, c.j, gtsam.Pose2(*c.measured), _loop_noise(robust))
+
+    def robust_pass(self) -> None:
+        """Optimise with every closure under the kernel, then without those still off."""
+        for c, idx in self.loops:
+            if c.accepted:
+                self.graph.replace(idx, self._loop_factor(c, True))
+        self.optimise()
+        if self.reject_outliers():
+            self.optimise()
 
     def optimise(self, iterations: int = 50) -> None:
         params = gtsam.LevenbergMarquardtParams()
@@ -126,6 +137,10 @@ class PoseGraph:
     def pose(self, k: int) -> Pose:
         p = self.values.atPose2(k)
         return (p.x(), p.y(), p.theta())
+
+    def variances(self) -> FloatArray:
+        """Per keyframe k, its odometry edge's (k - 1 to k) xy and heading variance."""
+        return self._var[: self.n]
 
     def poses(self) -> FloatArray:
         """The current estimates (a view: valid until the next change)."""
@@ -149,12 +164,10 @@ class PoseGraph:
 class GraphParams:
     key_m: float = 0.3
     key_deg: float = 15.0
-    search_m: float = 4.0  # loop candidates' keyframes lie this close to the estimate
-    min_gap: int = 20  # ... and at least this many keyframes back
-    submap: int = 5  # keyframes either side of the candidate in its submap
-    every: int = 1  # try loop closures at every n-th keyframe
-    cooldown: int = 5  # keyframes after an accepted closure before the next try
-    retry: int = 2  # keyframes after a failed try before the next (each try costs a search)
+    loops: ClosureParams = field(default_factory=ClosureParams)
+    weak: bool = True  # odometry edges stretched along their match's weak direction
+    cooldown: int = 3  # keyframes after an accepted closure before the next try
+    retry: int = 2  # keyframes after a correlative search before the next (each costs)
 
 
 def graph_slam(
@@ -174,69 +187,50 @@ def graph_slam(
     false closure.
     """
     keys = select_keyframes(front, params.key_m, params.key_deg)
+    lp = params.loops
     g = PoseGraph(tuple(front[0]))
     closures: list[LoopClosure] = []
-    candidates = 0
-    last_loop = last_try = -(10**9)
+    verifier = Verifier(lp)
+    tried = 0
+    anchor = 0  # the newer end of the last accepted closure: the drift window starts there
+    last_loop = last_search = -(10**9)
     bad = np.concatenate(([False], np.asarray(flagged, dtype=bool)))
     for n in range(1, len(keys)):
         a, b = keys[n - 1], keys[n]
         step = relative(tuple(front[a]), tuple(front[b]))
-        g.add_odometry(step, inflate=10.0 if bad[a + 1 : b + 1].any() else 1.0)
-        ready = n - last_loop >= params.cooldown and n - last_try >= params.retry
-        if n % params.every == 0 and ready:
-            found = _find_loop(g, n, keys, points, params)
-            if found is not None:
-                candidates += 1
-                closures.append(found)
-                last_try = n
-            if found is not None and found.accepted:
-                g.add_loop(found)
-                g.optimise(10)
-                last_loop = n
+        info = information(points[b], points[a], step) if params.weak else None
+        g.add_odometry(step, 10.0 if bad[a + 1 : b + 1].any() else 1.0, info)
+        if n - last_loop >= params.cooldown:
+            est = g.poses()
+            cum = path_lengths(est)
+            sig = drift_sigmas(est, g.variances(), n, anchor)
+            search = n - last_search >= params.retry
+            for m in candidates(est, sig, n, lp):
+                c = match(points, keys, est, n, m, lp, search=search)
+                if c is None:
+                    continue
+                tried += 1
+                closures.append(c)
+                if c.accepted:  # it fits both ways: the graph or another closure must agree
+                    c.accepted = False
+                    now = verifier.offer(c, est, cum, sig)
+                    for v in now:
+                        v.accepted = True
+                        g.add_loop(v)
+                    while now:  # the graph moved: closures that waited may agree now
+                        g.optimise(10)
+                        last_loop, anchor = n, n
+                        now = verifier.recheck(g.poses())
+                        for v in now:
+                            v.accepted = True
+                            g.add_loop(v)
+                    break
+            else:
+                last_search = n if search else last_search
         if progress is not None:
             progress(b, len(front))
     for c in planted or []:
         closures.append(c)
         g.add_loop(c)
-    g.optimise()
-    if g.reject_outliers():
-        g.optimise()
-    return GraphResult(keys, g.poses().copy(), closures, candidates)
-
-
-def _find_loop(
-    g: PoseGraph, n: int, keys: list[int], points: list[FloatArray], p: GraphParams
-) -> LoopClosure | None:
-    """The best-fitting closure of keyframe n onto an older submap near its estimate."""
-    if n <= p.min_gap:
-        return None
-    est = g.poses()
-    here = est[n]
-    old = est[: n - p.min_gap + 1]
-    d = np.hypot(old[:, 0] - here[0], old[:, 1] - here[1])
-    near = np.flatnonzero(d <= p.search_m)
-    if len(near) == 0:
-        return None
-    i = int(near[np.argmin(d[near])])
-    src = points[keys[n]]
-    if len(src) < 20:
-        return None
-    lo, hi = max(0, i - p.submap), min(n - p.min_gap, i + p.submap)
-    inv = np.linalg.inv(se2_matrix(*est[i]))
-    parts = []
-    for m in range(lo, hi + 1):
-        rel = se2_params(inv @ se2_matrix(*est[m]))
-        parts.append(transform(points[keys[m]], *rel))
-    submap = voxel_means(np.vstack(parts), 0.03)
-    if len(submap) < 20:
-        return None
-    ref = Reference(Target(submap), points[keys[i]])
-    guess = relative(tuple(est[i]), tuple(here))
-
-    def match(pts: FloatArray, tgt: Target, init: Pose) -> IcpResult:
-        return icp(pts, tgt, init, method="point_to_line", max_dist=(1.0, 0.3), trim=0.9)
-
-    rm = robust_match(src, ref, guess, match)
-    ok = rm.fit.ratio >= LOOP_RATIO and rm.fit.share >= LOOP_SHARE and rm.ok
-    return LoopClosure(i, n, rm.pose, rm.fit.share, rm.fit.ratio, accepted=ok)
+    g.robust_pass()
+    return GraphResult(keys, g.poses().copy(), closures, tried)
