@@ -194,6 +194,7 @@ def graph_slam(
     tried = 0
     anchor = 0  # the newer end of the last accepted closure: the drift window starts there
     last_loop = last_search = -(10**9)
+    searches = 0
     bad = np.concatenate(([False], np.asarray(flagged, dtype=bool)))
     for n in range(1, len(keys)):
         a, b = keys[n - 1], keys[n]
@@ -205,8 +206,12 @@ def graph_slam(
             cum = path_lengths(est)
             sig = drift_sigmas(est, g.variances(), n, anchor)
             search = n - last_search >= params.retry
-            for m in candidates(est, sig, n, lp):
-                c = match(points, keys, est, n, m, lp, search=search)
+            found = candidates(est, sig, n, lp)
+            for k, m in enumerate(found):
+                # ICP from the estimate on every candidate, the costly correlative search on
+                # one of them, in turn
+                turn = search and k == searches % len(found)
+                c = match(points, keys, est, n, m, lp, search=turn)
                 if c is None:
                     continue
                 tried += 1
@@ -226,7 +231,8 @@ def graph_slam(
                             g.add_loop(v)
                     break
             else:
-                last_search = n if search else last_search
+                if search and found:
+                    last_search, searches = n, searches + 1
         if progress is not None:
             progress(b, len(front))
     for c in planted or []:
