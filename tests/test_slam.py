@@ -252,3 +252,37 @@ def test_slam_command_writes_map_trajectory_summary_and_refuses_bad_input(tmp_pa
         assert p.returncode == 2, p.stderr
         assert len(p.stderr.strip().splitlines()) == 1 and "Traceback" not in p.stderr
     assert (out / "map.pgm").read_bytes() == before  # the good results still stand
+
+
+def test_graph_closes_the_loops_of_a_real_log() -> None:
+    """Seattle (241 keyframed scans, several loops): the closures take the front end's
+    drift out, and at nearly every kept closure the result's relative pose is the
+    corrected poses' one."""
+    from station.evaluation import align_se2
+
+    log = read_carmen(need(CARMEN / "seattle-corrected.log.gz"))
+    t = scan_times_ns(log.scans)
+    ref = np.array([s.pose for s in log.scans])
+    res = run_slam(log.scans, t, "graph")
+    gt = Trajectory(t, ref[:, 0], ref[:, 1], np.unwrap(ref[:, 2]))
+
+    def ate(tr: Trajectory) -> float:
+        al = align_se2(gt, tr).apply(tr)
+        return float(np.sqrt(np.mean((al.x - gt.x) ** 2 + (al.y - gt.y) ** 2)))
+
+    acc = [c for c in res.closures if c["accepted"]]
+    wrong = 0
+    for c in acc:
+        i, j = int(str(c["i"])), int(str(c["j"]))
+        tr = res.trajectory
+        est = relative((tr.x[i], tr.y[i], tr.theta[i]), (tr.x[j], tr.y[j], tr.theta[j]))
+        d = relative(relative(tuple(ref[i]), tuple(ref[j])), est)
+        wrong += math.hypot(d[0], d[1]) > 0.3
+    print(
+        f"seattle: front ATE {ate(res.front):.3f} m, graph {ate(res.trajectory):.3f} m, "
+        f"{len(acc)} closures kept, {wrong} of them off by > 0.3 m"
+    )
+    assert len(acc) >= 10
+    assert wrong <= len(acc) // 10
+    assert ate(res.trajectory) < 0.6 * ate(res.front)
+    assert ate(res.trajectory) < 0.2

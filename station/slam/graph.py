@@ -3,20 +3,20 @@
 Nodes are keyframes: a scan where the robot has moved ``key_m`` or turned
 ``key_deg`` since the last one (a keyframed public log keeps every scan).
 Odometry edges are the front end's relative poses between consecutive
-keyframes, with a covariance that grows with the step and is inflated where
-the front end flagged a match it could not verify (its fit check failed).
+keyframes, with a covariance that grows with the step, is inflated where the
+front end flagged a match it could not verify, and is stretched along the
+match's weak direction (:mod:`station.slam.edges`), under a Huber kernel.
 
-Loop closures: each new keyframe is matched against a submap (the points of
-an older keyframe and its neighbours, placed with their current estimates)
-whose keyframe lies within ``search_m`` of the new one's estimate, from the
-estimated relative pose, by the front end's robust matcher (guess, zero,
-several headings, a correlative search over a window). A closure is kept only
-when the fit check passes with a stricter ratio (``LOOP_RATIO``). Closures
-enter with a Cauchy kernel: one that disagrees with the rest costs little.
-After the last keyframe the graph is optimised in batch (Levenberg-Marquardt),
-every closure whose residual is still large (``REJECT_M``, ``REJECT_DEG``)
-is rejected and the graph optimised again without it, so a false closure
-that passed the fit check (a repeated corridor) cannot bend the map.
+Loop closures (:mod:`station.slam.closures`): at each keyframe, older
+submaps within the drift accumulated since the last closure are matched by
+the new keyframe's local submap; a match that fits on both sides, asks for a
+correction within the drift, and agrees with the graph or with another
+closure is added. Verified closures enter as plain least squares, so they can
+pull metres of drift in. After the last keyframe every closure gets a Cauchy
+kernel, the graph is optimised in batch (Levenberg-Marquardt), every closure
+whose residual is still large (``REJECT_M``, ``REJECT_DEG``) is rejected and
+the graph optimised again without it, so a false closure that passed (a
+repeated corridor) cannot bend the map.
 """
 
 from __future__ import annotations
