@@ -28,12 +28,15 @@ TYPICAL = 0.2  # a well-constrained match's weakest eigenvalue (per point, norma
 MAX_SCALE = 100.0  # the sigma grows at most this much along a weak direction
 NEAR = 0.3  # m: pairs for the information
 HUBER_K = 1.345
+FLAGGED_TURN = math.radians(45.0)  # rad: the heading sigma of a flagged match, at least
 
 
 def base_sigmas(step: Pose, inflate: float) -> FloatArray:
     dist = math.hypot(step[0], step[1])
     sxy = (0.01 + 0.03 * dist) * inflate
     sth = (math.radians(0.25) + 0.02 * abs(step[2])) * inflate
+    if inflate > 1:  # a match the front end could not verify may be off by any turn
+        sth = max(sth, FLAGGED_TURN)
     return np.array([sxy, sxy, sth])
 
 
