@@ -108,12 +108,12 @@ class PoseGraph:
         self._est[k] = (new.x(), new.y(), new.theta())
         self.n += 1
 
-    def add_loop(self, c: LoopClosure, robust: bool = False) -> None:
+    def add_loop(self, c: LoopClosure) -> None:
         """A closure's factor: plain least squares while the graph is built (a verified
-        closure must be able to pull metres of drift in; a kernel would ignore it), robust
-        in the final pass."""
+        closure must be able to pull metres of drift in; a kernel would ignore it); the
+        final pass (:meth:`robust_pass`) puts it under the kernel."""
         self.loops.append((c, int(self.graph.size())))
-        self.graph.add(self._loop_factor(c, robust))
+        self.graph.add(self._loop_factor(c, False))
 
     @staticmethod
     def _loop_factor(c: LoopClosure, robust: bool) -> gtsam.BetweenFactorPose2:
