@@ -250,7 +250,7 @@ def main() -> int:
         return 1
     names = [n for n in args.logs.split(",") if n]
     logs = sorted(
-        p for p in CARMEN.glob("*.log.gz") if not names or p.name.split("-corr")[0] in names
+        p for p in CARMEN.glob("*.log.gz") if not names or p.name.split("-corrected")[0] in names
     )
     if args.no_logs:
         logs = []
