@@ -144,9 +144,12 @@ def robot(module_link: RobotLink) -> Iterator[Any]:
 
 
 @pytest.fixture
-def fresh(robot: Any) -> Iterator[None]:
-    """Each test starts and ends with the robot stopped and the e-stop released."""
+def fresh(browser: Any, robot: Any) -> Iterator[None]:
+    """Each test starts and ends with the robot stopped and the e-stop released, and with
+    no page left open (a failed test's page would keep the driver's seat from the next)."""
     yield
+    for context in list(browser.contexts):
+        context.close()
     robot.call("release")
     robot.call("stop")
 

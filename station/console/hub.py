@@ -46,6 +46,8 @@ SCAN_HZ = 8.0
 POSE_WAIT_S = 1.0
 #: When the robot lacks an op (an older robotd), ask again this seldom.
 RETRY_S = 5.0
+#: A pattern stops as failed when the robot has answered none of its drives this long.
+PATTERN_LOST_S = 3.0
 #: Messages a slow page may have queued before it misses some (previews, telemetry).
 PAGE_QUEUE = 32
 
@@ -291,13 +293,23 @@ class Hub:
         t0 = loop.time()
         k = 0
         outcome = "done"
+        unanswered_since: float | None = None
         try:
             while True:
                 t = loop.time() - t0
                 cmd = player.command(t)
                 if cmd is None:
                     break
-                await self.link.call("drive", timeout_s=1.0, linear=cmd[0], angular=cmd[1])
+                try:
+                    await self.link.call("drive", timeout_s=1.0, linear=cmd[0], angular=cmd[1])
+                    unanswered_since = None
+                except RobotTimeout:
+                    # one late reply (a loaded robot computer) is not a lost robot: the
+                    # robot's deadman holds it still meanwhile; give up after PATTERN_LOST_S
+                    now = loop.time()
+                    unanswered_since = unanswered_since or now - 1.0
+                    if now - unanswered_since >= PATTERN_LOST_S:
+                        raise
                 if k % 4 == 0:
                     self.broadcast({"type": "pattern", "name": name, "t": t, "total": player.total})
                 k = max(k + 1, math.ceil(t / period))
