@@ -25,6 +25,10 @@ CARMEN = Path(__file__).resolve().parents[2] / "shared" / "data" / "carmen"
 OREBRO = CARMEN / "orebro-corrected.log.gz"
 
 
+def _xyt(traj: Trajectory) -> np.ndarray:
+    return np.column_stack((traj.x, traj.y, traj.theta))
+
+
 def _pair_errors(ref: np.ndarray, est: np.ndarray) -> np.ndarray:
     out = []
     for k in range(1, len(ref)):
@@ -47,8 +51,8 @@ def test_keyframed_log_is_matched_without_a_guess() -> None:
     plain = icp_odometry(scans, t, mode="scan_to_scan", robust=False).trajectory
     robust = icp_odometry(scans, t, mode="scan_to_scan", robust=True)
     tr = robust.trajectory
-    e_plain = _pair_errors(ref, np.column_stack((plain.x, plain.y, plain.theta)))
-    e_rob = _pair_errors(ref, np.column_stack((tr.x, tr.y, tr.theta)))
+    e_plain = _pair_errors(ref, _xyt(plain))
+    e_rob = _pair_errors(ref, _xyt(tr))
     print(
         f"orebro {len(scans)} scans: plain median {np.median(e_plain):.3f} m, off>20cm "
         f"{np.mean(e_plain > 0.2):.0%}; robust {np.median(e_rob):.3f} m, "
@@ -72,10 +76,8 @@ def test_corridor_is_not_slid_along_and_its_ambiguity_is_flagged() -> None:
     ref = np.array([s.pose for s in scans])
     plain = icp_odometry(scans, t, mode="scan_to_scan", robust=False).trajectory
     lo = icp_odometry(scans, t, mode="scan_to_scan", robust=True)
-    e_plain = _pair_errors(ref, np.column_stack((plain.x, plain.y, plain.theta)))
-    e_rob = _pair_errors(
-        ref, np.column_stack((lo.trajectory.x, lo.trajectory.y, lo.trajectory.theta))
-    )
+    e_plain = _pair_errors(ref, _xyt(plain))
+    e_rob = _pair_errors(ref, _xyt(lo.trajectory))
     amb = np.flatnonzero(lo.ambiguous)
     sigma = np.array([math.sqrt(np.linalg.eigvalsh(c)[-1]) for c in lo.covariances])
     print(
@@ -194,7 +196,7 @@ def test_loop_in_a_map_made_world_is_closed_and_a_false_closure_has_no_effect(
     assert acc
     assert err < 0.05
     # a false closure planted: "the last keyframe is where the 40th was" (metres away)
-    fp = np.column_stack((res.front.x, res.front.y, res.front.theta))
+    fp = _xyt(res.front)
     pts = [s.points() for s in scans]
     assert res.key_poses is not None
     n = len(res.keyframes) - 1
@@ -315,7 +317,7 @@ def test_rbpf_mends_an_odometry_step_a_metre_and_a_half_off(tmp_path: Path) -> N
     odo = Trajectory(t, dr[:, 0], dr[:, 1], dr[:, 2])
     res = run_slam(scans, t, "rbpf", odometry=odo, particles=10)
     tr = res.trajectory
-    est = np.column_stack((tr.x, tr.y, tr.theta))
+    est = _xyt(tr)
     err = _pair_errors(path, est)
     rest = np.delete(err, 29).max()
     print(f"rbpf pair error at the wrong step {err[29]:.3f} m, worst elsewhere {rest:.3f} m")
