@@ -354,57 +354,17 @@ def save_png(
     dpi: int = 150,
     links: Sequence[tuple[npt.ArrayLike, npt.ArrayLike]] = (),
 ) -> Path:
-    """The map in grey (black occupied, white free, mid-grey unknown), trajectory in red."""
-    from matplotlib.figure import Figure
+    """The map in grey (black occupied, white free, mid-grey unknown), trajectory in red.
 
-    path = Path(path)
-    fig = Figure(figsize=(8, 8 * grid.shape[0] / max(grid.shape[1], 1) + 0.5))
-    ax = fig.subplots()
-    xmin, ymin, xmax, ymax = grid.extent
-    ax.imshow(
-        1.0 - grid.probabilities(),
-        cmap="gray",
-        vmin=0.0,
-        vmax=1.0,
-        origin="lower",
-        extent=(xmin, xmax, ymin, ymax),
-        interpolation="nearest",
-    )
+    Drawn without matplotlib (:mod:`station.lidar.map_picture`: 30x faster).
+    """
+    from station.lidar.map_picture import render_map
+
+    grey = np.rint((1.0 - grid.probabilities()) * 255).astype(np.uint8)
+    xy = None
     if trajectory_xy is not None:
-        t = np.asarray(trajectory_xy, dtype=np.float64).reshape(-1, 2)
-        if len(t):
-            ax.plot(t[:, 0], t[:, 1], "-", color="tab:red", linewidth=0.8)
-            ax.plot(t[0, 0], t[0, 1], "o", color="tab:green", markersize=4)
-    for a, b in links:  # loop closures
-        (ax0, ay0), (bx0, by0) = np.asarray(a), np.asarray(b)
-        ax.plot([ax0, bx0], [ay0, by0], "-", color="tab:blue", linewidth=0.6)
-    from matplotlib.patches import Patch
-
-    handles: list[object] = [
-        Patch(facecolor="black", label="occupied"),
-        Patch(facecolor="white", edgecolor="0.5", label="free"),
-        Patch(facecolor=str(1 - 0.5), edgecolor="0.5", label="unknown"),
-    ]
-    if trajectory_xy is not None and len(np.asarray(trajectory_xy).reshape(-1, 2)):
-        from matplotlib.lines import Line2D
-
-        handles += [
-            Line2D([], [], color="tab:red", lw=1.2, label="path"),
-            Line2D([], [], color="tab:green", marker="o", lw=0, label="start"),
-        ]
-    if links:
-        from matplotlib.lines import Line2D
-
-        handles.append(Line2D([], [], color="tab:blue", lw=0.8, label="loop closure"))
-    ax.legend(handles=handles, fontsize=7, loc="upper right", framealpha=0.85)
-    ax.set_xlabel("x [m]")
-    ax.set_ylabel("y [m]")
-    ax.set_aspect("equal")
-    if title:
-        ax.set_title(title)
-    fig.tight_layout()
-    fig.savefig(path, dpi=dpi)
-    return path
+        xy = np.asarray(trajectory_xy, dtype=np.float64).reshape(-1, 2)
+    return render_map(grey, grid.extent, Path(path), xy, title=title, dpi=dpi, links=links)
 
 
 # ---------------------------------------------------------------------- agreement
