@@ -99,7 +99,10 @@ def main() -> int:
         for p in pulled:
             demo.run("station.cli", "inspect", p["path"])
         report = root / "report"
-        demo.run("station.cli", "process", *[p["path"] for p in pulled], "-o", str(report))
+        demo.run(
+            "station.cli", "process", *[p["path"] for p in pulled], "--slam-experiment",
+            "-o", str(report),
+        )  # fmt: skip
         print(f"demo: done; the data is in {root}; the report is {report / 'report.html'}")
         return 0
     except subprocess.CalledProcessError as e:

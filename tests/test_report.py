@@ -50,8 +50,8 @@ def test_process_two_sessions_builds_the_report(tmp_path: Path, sim_sessions: Si
     # bars, the best few, error over, pose over time, RPE, one per method; the session has
     # LiDAR scans: a map from the ground truth and one per method
     plots = 5 + len(METHODS)
-    slam_maps = session["slam_experiment"]["maps"]["methods"]  # the SLAM experiment's maps
-    assert len(images) == plots + 1 + len(session["maps"]["methods"]) + len(slam_maps)
+    assert session["slam_experiment"] is None  # not asked for (--slam-experiment)
+    assert len(images) == plots + 1 + len(session["maps"]["methods"])
     for k, data in enumerate(images):
         img = cv2.imdecode(np.frombuffer(base64.b64decode(data), np.uint8), cv2.IMREAD_COLOR)
         assert img is not None and img.shape[0] > 300 and img.shape[1] > 500
@@ -70,7 +70,7 @@ def test_process_draws_and_scores_maps_of_a_session_with_lidar(
     """Maps from the ground truth and every method, scored against the ground truth's."""
     folders = sim_sessions.many(LOOP_SESSIONS)  # test_lidar_methods' sessions
     out = tmp_path / "report"
-    p = station("process", str(folders["loop"]), "-o", str(out), timeout=300)
+    p = station("process", str(folders["loop"]), "--slam-experiment", "-o", str(out), timeout=300)
     assert p.returncode == 0, p.stderr
     (session,) = json.loads((out / "results.json").read_text())["sessions"]
     maps = session["maps"]
@@ -129,7 +129,10 @@ def test_process_draws_and_scores_maps_of_a_session_with_lidar(
     hsv = cv2.cvtColor(ref, cv2.COLOR_BGR2HSV)
     assert ((hsv[:, :, 1] > 120) & (hsv[:, :, 2] > 120)).mean() > 0.0005  # the red path
     # a session without LiDAR has no map section
-    p = station("process", str(folders["nolidar"]), "-o", str(tmp_path / "plain"), timeout=300)
+    p = station(
+        "process", str(folders["nolidar"]), "--slam-experiment", "-o", str(tmp_path / "plain"),
+        timeout=300,
+    )  # fmt: skip
     assert p.returncode == 0, p.stderr
     (plain,) = json.loads((tmp_path / "plain" / "results.json").read_text())["sessions"]
     assert plain["maps"] is None and "icp" in plain["skipped"]
@@ -138,8 +141,9 @@ def test_process_draws_and_scores_maps_of_a_session_with_lidar(
     assert "SLAM from each" not in (tmp_path / "plain" / "report.html").read_text()
     # --methods: only those run (and map); a name that is none is refused in one line
     p = station(
-        "process", str(folders["loop"]), "--methods", "rotary,icp", "-o", str(tmp_path / "two")
-    )
+        "process", str(folders["loop"]), "--methods", "rotary,icp", "--slam-experiment",
+        "-o", str(tmp_path / "two"),
+    )  # fmt: skip
     assert p.returncode == 0, p.stderr
     (two,) = json.loads((tmp_path / "two" / "results.json").read_text())["sessions"]
     assert set(two["methods"]) == {"rotary", "icp"} and set(two["maps"]["methods"]) == {

@@ -59,6 +59,12 @@ def add_parser(sub: Any) -> None:
         help="run the tasks on this Dask distributed scheduler (tcp://HOST:PORT) instead; "
         "its workers need odomlab and the same paths to the sessions and -o",
     )
+    p.add_argument(
+        "--slam-experiment",
+        action="store_true",
+        help="also the third paper's experiment: each SLAM method from each odometry input "
+        "(ten more SLAM runs a session: most of the time with every method)",
+    )
     p.set_defaults(func=cmd_process)
 
 
@@ -82,7 +88,9 @@ def cmd_process(args: argparse.Namespace) -> int:
         raise InputError(f"--workers must be >= 1, got {args.workers}")
     out: Path = args.out
     out.mkdir(parents=True, exist_ok=True)
-    job = Processing(sessions, cal_session, args.camera, list(args.model), methods, out)
+    job = Processing(
+        sessions, cal_session, args.camera, list(args.model), methods, out, args.slam_experiment
+    )
     with (
         Progress(
             TextColumn("{task.description}"),

@@ -177,6 +177,8 @@ class Processing:
     models: list[Path]
     methods: list[str]
     out: Path
+    #: the report's SLAM experiment (slam_section): asked for, as it is ten SLAM runs a session
+    slam_experiment: bool = False
     calibration: calib.Calibration | None = field(default=None, init=False)
     times: list[TaskTime] = field(default_factory=list, init=False)
 
@@ -192,7 +194,7 @@ class Processing:
             )
         self._order = [*self.methods, *(m.name for m in self.models)]
         # the report's SLAM experiment: the SLAM methods asked for, from each odometry input
-        self._slam = slam_methods(self.methods)
+        self._slam = slam_methods(self.methods) if self.slam_experiment else []
         self._slam_inputs = fed_inputs() if self._slam else []
 
     def rows(self) -> list[tuple[str, int]]:
