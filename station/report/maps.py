@@ -14,8 +14,8 @@ trajectory figures.
 Choices, measured on a 60 s simulated session (419 scans of 360 beams):
 
 - 0.05 m cells (``station map``'s default): a map of a minute's scans takes
-  about 0.1 s to build; the PNGs are what costs (0.09 s each at
-  100 dpi, 800 px wide, against 0.12-0.4 s at 150 dpi).
+  about 0.1 s to build; its PNG 0.02 s (:mod:`station.lidar.map_picture`, 100 dpi,
+  800 px wide; through matplotlib it was 0.28 s).
 - A no-return beam clears nothing: in the simulator a missing return is a
   dropout in front of a wall, not free space out to the maximum range, and
   clearing along it fills the outside of the arena with noise (the scores
@@ -25,7 +25,11 @@ Choices, measured on a 60 s simulated session (419 scans of 360 beams):
   pose, a robot turning at 1.7 rad/s smears the walls a quarter metre thick.
 - At most :data:`MAX_SCANS` scans, evenly spaced over the session: an hour
   (25,000 scans) drawn into ten maps took 40 s, and a map of one room does
-  not change from its two-thousandth scan on.
+  not change from its thousandth scan on (a 10-minute simulated session of
+  4,199 scans, maps from rotary, rotary+gyro and the IMU: both shares
+  within 0.03 of those from 2,000 scans but the IMU's reference share, a
+  noisy 0.64 / 0.48 / 0.58 at 2,000 / 1,000 / 600 scans; 0.6 s of CPU a map
+  against 1.4 s). A minute's session (420 scans) draws all its scans.
 - Every map uses the same scans: those inside the time span of every
   trajectory (ground truth and methods), so no map is scored on more or
   fewer walls than another.
@@ -54,7 +58,7 @@ RESOLUTION_M = 0.05
 TOLERANCE_CELLS = 1
 MARGIN_M = 0.5  # around the walls and the path
 MAX_GROWTH_M = 10.0  # how far a method's map may reach beyond the reference's area
-MAX_SCANS = 2000  # scans drawn into each map, evenly spaced over the session
+MAX_SCANS = 1000  # scans drawn into each map, evenly spaced over the session
 DPI = 100
 
 Box = tuple[float, float, float, float]
