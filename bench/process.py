@@ -46,6 +46,16 @@ sys.path.insert(0, str(REPO))
 from station.report.timings import TIMINGS, comparable_outputs  # noqa: E402
 
 ENV = {**os.environ, "PYTHONPATH": str(REPO)}
+#: the cluster's workers without their statistical profiler (every thread's stack every
+#: 10 ms) and without the malloc trim threshold their nanny sets (64 KiB: glibc gives
+#: freed memory back at once, and the next numpy temporary faults it in again); the
+#: run "dask-defaults" keeps both, for the comparison
+DASK_WORKERS = {
+    "distributed.worker.profile.enabled": False,
+    "distributed.nanny.pre-spawn-environ": {
+        "OMP_NUM_THREADS": 1, "MKL_NUM_THREADS": 1, "OPENBLAS_NUM_THREADS": 1,
+    },
+}  # fmt: skip
 
 
 def simulate(out: Path, seconds: float, seed: int) -> None:
@@ -146,11 +156,20 @@ def main() -> None:
         "rotary,optical,imu,rotary+gyro,optical+gyro,ekf,calibrated,icp,generalized",
     )
     ap.add_argument(
-        "--runs", default="serial,pool,dask", help="which of serial,pool,dask (default: all)"
+        "--runs",
+        default="serial,pool,dask",
+        help="which of serial,pool,dask,dask-defaults (default: the first three; "
+        "dask-defaults: a cluster with Dask's own worker settings, for the comparison)",
+    )
+    ap.add_argument(
+        "--slam-experiment", action="store_true", help="station process --slam-experiment too"
     )
     args = ap.parse_args()
     methods = ["--methods", args.methods] if args.methods else []
+    if args.slam_experiment:
+        methods.append("--slam-experiment")
     which = args.runs.split(",")
+    import dask
     from distributed import LocalCluster
 
     console = Console(width=130)
@@ -178,21 +197,31 @@ def main() -> None:
                 sessions, Path(tmp) / "pool", ["--workers", str(args.workers), *methods], []
             )
             folders[name] = "pool"
-        if "dask" in which:
-            with LocalCluster(
+        for run, config, name in (
+            ("dask", DASK_WORKERS, "Dask LocalCluster (2 workers)"),
+            ("dask-defaults", {}, "Dask LocalCluster, its defaults"),
+        ):
+            if run not in which:
+                continue
+            with dask.config.set(config), LocalCluster(
                 n_workers=2, threads_per_worker=1, processes=True, host="127.0.0.1",
                 dashboard_address=None,
             ) as cluster:  # fmt: skip
                 workers = [w.pid for w in psutil.Process().children(recursive=True)]
-                name = "Dask LocalCluster (2 workers)"
                 runs[name] = process(
-                    sessions, Path(tmp) / "dask",
+                    sessions, Path(tmp) / run,
                     ["--scheduler", cluster.scheduler_address, *methods], workers,
                 )  # fmt: skip
-                folders[name] = "dask"
+                folders[name] = run
         first = next(iter(folders.values()))
         base = comparable_outputs(Path(tmp) / first)
-        same = {name: comparable_outputs(Path(tmp) / f) == base for name, f in folders.items()}
+        differ = {}
+        for name, f in folders.items():
+            files = comparable_outputs(Path(tmp) / f)
+            differ[name] = sorted(
+                k for k in files.keys() | base.keys() if files.get(k) != base.get(k)
+            )
+        same = {name: not d for name, d in differ.items()}
     ref = next(iter(runs.values()))[0]
     what = "every method" if not args.methods else args.methods
     table = Table(
@@ -214,6 +243,9 @@ def main() -> None:
             f"{max(task_cpu):.1f}", mem, str(same[name]), f"{load[0]:.1f}, {load[1]:.1f}",
         )  # fmt: skip
     console.print(table)
+    for name, files in differ.items():
+        if files:
+            console.print(f"{name}: differs from {first} in {', '.join(files[:8])}")
     console.print(where_the_time_goes(next(iter(runs.values()))[3]))
     console.print(
         f"goal: under 60 s for an hour with every method on this machine "
