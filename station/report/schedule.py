@@ -10,6 +10,11 @@ executor, one of three:
 - ``scheduler=ADDRESS``: a Dask distributed cluster, through the client's own
   ``concurrent.futures`` face (``Client.get_executor``). Its workers need
   odomlab installed and the session and output folders at the same paths.
+  Dask's worker defaults cost CPU here: the statistical profiler
+  (``distributed.worker.profile.enabled``) and the nanny's 64 KiB
+  ``MALLOC_TRIM_THRESHOLD_`` (``distributed.nanny.pre-spawn-environ``);
+  bench/process.py turns both off and measured 19 % less CPU for the same
+  tasks (97 s against 79 s, serial 51 s).
 
 The driver (:class:`Processing`) keeps the tasks whose inputs exist in a
 queue and hands the executor one more than it has workers: the task on the
