@@ -356,7 +356,7 @@ def save_png(
 ) -> Path:
     """The map in grey (black occupied, white free, mid-grey unknown), trajectory in red.
 
-    Drawn without matplotlib (:mod:`station.lidar.map_picture`: 30x faster).
+    Drawn without matplotlib (:mod:`station.lidar.map_picture`: 15x less CPU).
     """
     from station.lidar.map_picture import render_map
 
