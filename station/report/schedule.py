@@ -10,6 +10,11 @@ executor, one of three:
 - ``scheduler=ADDRESS``: a Dask distributed cluster, through the client's own
   ``concurrent.futures`` face (``Client.get_executor``). Its workers need
   odomlab installed and the session and output folders at the same paths.
+  Dask's worker defaults cost CPU here: the statistical profiler
+  (``distributed.worker.profile.enabled``) and the nanny's 64 KiB
+  ``MALLOC_TRIM_THRESHOLD_`` (``distributed.nanny.pre-spawn-environ``);
+  bench/process.py turns both off and measured 19 % less CPU for the same
+  tasks (97 s against 79 s, serial 51 s).
 
 The driver (:class:`Processing`) keeps the tasks whose inputs exist in a
 queue and hands the executor one more than it has workers: the task on the
@@ -177,6 +182,8 @@ class Processing:
     models: list[Path]
     methods: list[str]
     out: Path
+    #: the report's SLAM experiment (slam_section): asked for, as it is ten SLAM runs a session
+    slam_experiment: bool = False
     calibration: calib.Calibration | None = field(default=None, init=False)
     times: list[TaskTime] = field(default_factory=list, init=False)
 
@@ -192,7 +199,7 @@ class Processing:
             )
         self._order = [*self.methods, *(m.name for m in self.models)]
         # the report's SLAM experiment: the SLAM methods asked for, from each odometry input
-        self._slam = slam_methods(self.methods)
+        self._slam = slam_methods(self.methods) if self.slam_experiment else []
         self._slam_inputs = fed_inputs() if self._slam else []
 
     def rows(self) -> list[tuple[str, int]]:
