@@ -30,6 +30,16 @@ def session(sim_sessions: SimSessions) -> Path:
 
 
 @pytest.fixture(scope="module")
+def session_gt(session: Path, tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, str]:
+    """``station groundtruth SESSION --json`` run once: its output folder and its stdout
+    (the tests that only read them share the one run)."""
+    out = tmp_path_factory.mktemp("session-gt") / "gt"
+    r = station("groundtruth", str(session), "-o", str(out), "--json", timeout=300)
+    assert r.returncode == 0, r.stderr
+    return out, r.stdout
+
+
+@pytest.fixture(scope="module")
 def camera() -> CameraModel:
     cfg = load_config(None)
     return CameraModel.from_config(cfg.sim.camera, 1920, 1080)
@@ -144,11 +154,11 @@ def test_gaps_are_filled_or_flagged_and_outliers_rejected() -> None:
     assert abs(cov["missing"] - 10 / 40) < 1e-12
 
 
-def test_session_groundtruth_command_against_the_true_pose(session: Path, tmp_path: Path) -> None:
-    out = tmp_path / "gt"
-    r = station("groundtruth", str(session), "-o", str(out), "--json", timeout=300)
-    assert r.returncode == 0, r.stderr
-    rep = json.loads(r.stdout)
+def test_session_groundtruth_command_against_the_true_pose(
+    session: Path, session_gt: tuple[Path, str]
+) -> None:
+    out, stdout = session_gt
+    rep = json.loads(stdout)
     assert rep["coverage"]["detected"] > 0.99
     rows = _rows(out / "groundtruth.csv")
     truth = SessionReader(session).sim_truth()
@@ -168,7 +178,9 @@ def test_session_groundtruth_command_against_the_true_pose(session: Path, tmp_pa
     assert len(rep["calibrations"][0]["held_out_residual_mm"]) == 15
 
 
-def test_image_folder_and_video_give_the_session_poses(session: Path, tmp_path: Path) -> None:
+def test_image_folder_and_video_give_the_session_poses(
+    session: Path, session_gt: tuple[Path, str], tmp_path: Path
+) -> None:
     records = SessionReader(session).records()
     folder = tmp_path / "frames"
     folder.mkdir()
@@ -178,8 +190,6 @@ def test_image_folder_and_video_give_the_session_poses(session: Path, tmp_path: 
             assert r.camera is not None
             (folder / f"{r.seq:06d}.jpg").write_bytes(r.camera.data)
             f.write(f"{r.t_ns}\n")
-    a = station("groundtruth", str(session), "-o", str(tmp_path / "a"), timeout=300)
-    assert a.returncode == 0, a.stderr
     b = station(
         "groundtruth",
         "--video",
@@ -193,7 +203,7 @@ def test_image_folder_and_video_give_the_session_poses(session: Path, tmp_path: 
         timeout=300,
     )
     assert b.returncode == 0, b.stderr
-    rows_a = _rows(tmp_path / "a" / "groundtruth.csv")
+    rows_a = _rows(session_gt[0] / "groundtruth.csv")  # the session's own ground truth
     rows_b = _rows(tmp_path / "b.csv")
     assert [r["t_ns"] for r in rows_a] == [r["t_ns"] for r in rows_b]
     for key in ("x", "y", "theta", "status"):
