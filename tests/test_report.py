@@ -12,19 +12,50 @@ import cv2
 import numpy as np
 import pytest
 
-from odomlab_testkit.sessions import SimSessions
+from odomlab_testkit.sessions import Sim, SimSessions
 from shared.session import read_manifest
 from station.odometry.methods import METHODS
-from station.report.slam_section import INPUTS
+from station.report.slam_section import INPUTS, slam_methods
 from tests.conftest import station
 from tests.test_lidar_methods import LOOP_SESSIONS
 
+#: the calibration session of both tests (the calibrated kinematics are fitted on it)
+CAL = Sim(25, camera=False, drive="umbmark_ccw")
+#: every method but SLAM's: their experiment (ten more SLAM runs a session) is the loop's test
+NO_SLAM = [m for m in METHODS if m not in slam_methods(list(METHODS))]
+
+
+def _check_images(html: str, plots: int, maps: int) -> None:
+    """The report's PNGs: ``plots`` plots drawn in colour, then ``maps`` maps."""
+    images = re.findall(r'src="data:image/png;base64,([^"]+)"', html)
+    assert len(images) == plots + maps
+    for k, data in enumerate(images):
+        img = cv2.imdecode(np.frombuffer(base64.b64decode(data), np.uint8), cv2.IMREAD_COLOR)
+        assert img is not None and img.shape[0] > 300 and img.shape[1] > 500
+        if k < plots:  # (the maps are grey, their thin path is checked in the maps' test)
+            # something was drawn in colour (plot lines, bars), not just black axes on white
+            saturation = cv2.cvtColor(img, cv2.COLOR_BGR2HSV)[:, :, 1]
+            assert (saturation > 80).mean() > 0.001
+
+
+def _check_methods(session: dict, out: Path, folder: Path, html: str) -> None:
+    """Each method's row: a finite ATE over most records, its TUM file, the best one marked."""
+    for name, m in session["methods"].items():
+        assert math.isfinite(m["ate_rmse_m"]) and m["ate_rmse_m"] > 0, name
+        assert m["origin"]["matched"] >= 140, name
+        assert (out / folder.name / f"{name.replace('+', '_')}.tum").exists()
+    best = min(session["methods"], key=lambda k: session["methods"][k]["ate_rmse_m"])
+    for name in session["methods"]:
+        assert f"<td>{name}{' <b>(best ATE)</b>' if name == best else ''}</td>" in html
+
 
 def test_process_two_sessions_builds_the_report(tmp_path: Path, sim_sessions: SimSessions) -> None:
-    cal = sim_sessions(25, camera=False, drive="umbmark_ccw")
+    """The camera's ground truth, every method but SLAM's (``--methods``), the report."""
+    cal = sim_sessions.many({"cal": CAL})["cal"]
     run = sim_sessions(20, seed=11)  # test_groundtruth's session
     out = tmp_path / "report"
-    p = station("process", str(cal), str(run), "-o", str(out), timeout=300)
+    args = ["--methods", ",".join(NO_SLAM)]
+    p = station("process", str(cal), str(run), *args, "-o", str(out), timeout=300)
     assert p.returncode == 0, p.stderr
     assert f"report: {out / 'report.html'}" in p.stdout
     results = json.loads((out / "results.json").read_text())
@@ -34,11 +65,9 @@ def test_process_two_sessions_builds_the_report(tmp_path: Path, sim_sessions: Si
     # which information pinned the camera, and the possible error that leaves
     fit = session["ground_truth"]["camera_fit"]
     assert "the robot marker in" in fit["mode"] and fit["possible_error_mm"] > 0, fit
-    assert set(session["methods"]) == set(METHODS)  # calibrated too: fitted on the first session
-    for name, m in session["methods"].items():
-        assert math.isfinite(m["ate_rmse_m"]) and m["ate_rmse_m"] > 0, name
-        assert m["origin"]["matched"] >= 140, name
-        assert (out / run.name / f"{name.replace('+', '_')}.tum").exists()
+    # --methods: only those run (and map); calibrated too: fitted on the first session
+    assert set(session["methods"]) == set(NO_SLAM) == set(session["maps"]["methods"])
+    assert session["slam_experiment"] is None  # no SLAM method asked for: no experiment
     # gyro heading beats kinematics with the physical track width on a slipping tracked robot
     assert (
         session["methods"]["rotary+gyro"]["ate_rmse_m"] < session["methods"]["rotary"]["ate_rmse_m"]
@@ -46,33 +75,24 @@ def test_process_two_sessions_builds_the_report(tmp_path: Path, sim_sessions: Si
     assert "Calibrated kinematics fitted on" in results["notes"][0]
     html = (out / "report.html").read_text()
     assert f"Camera: {fit['mode']}; the height correction may be off by up to " in html
-    images = re.findall(r'src="data:image/png;base64,([^"]+)"', html)
+    assert "SLAM from each" not in html
     # bars, the best few, error over, pose over time, RPE, one per method; the session has
     # LiDAR scans: a map from the ground truth and one per method
-    plots = 5 + len(METHODS)
-    slam_maps = session["slam_experiment"]["maps"]["methods"]  # the SLAM experiment's maps
-    assert len(images) == plots + 1 + len(session["maps"]["methods"]) + len(slam_maps)
-    for k, data in enumerate(images):
-        img = cv2.imdecode(np.frombuffer(base64.b64decode(data), np.uint8), cv2.IMREAD_COLOR)
-        assert img is not None and img.shape[0] > 300 and img.shape[1] > 500
-        if k < plots:  # (the maps are grey, their thin path is checked in the maps' test)
-            # something was drawn in colour (plot lines, bars), not just black axes on white
-            saturation = cv2.cvtColor(img, cv2.COLOR_BGR2HSV)[:, :, 1]
-            assert (saturation > 80).mean() > 0.001
-    best = min(session["methods"], key=lambda k: session["methods"][k]["ate_rmse_m"])
-    for name in METHODS:
-        assert f"<td>{name}{' <b>(best ATE)</b>' if name == best else ''}</td>" in html
+    _check_images(html, 5 + len(NO_SLAM), 1 + len(session["maps"]["methods"]))
+    _check_methods(session, out, run, html)
 
 
 def test_process_draws_and_scores_maps_of_a_session_with_lidar(
     tmp_path: Path, sim_sessions: SimSessions
 ) -> None:
-    """Maps from the ground truth and every method, scored against the ground truth's."""
-    folders = sim_sessions.many(LOOP_SESSIONS)  # test_lidar_methods' sessions
+    """Every method (SLAM and its experiment too): maps from the ground truth and every
+    method, scored against the ground truth's."""
+    folders = sim_sessions.many({**LOOP_SESSIONS, "cal": CAL})  # test_lidar_methods' loop
     out = tmp_path / "report"
-    p = station("process", str(folders["loop"]), "-o", str(out), timeout=300)
+    p = station("process", str(folders["cal"]), str(folders["loop"]), "-o", str(out), timeout=300)
     assert p.returncode == 0, p.stderr
     (session,) = json.loads((out / "results.json").read_text())["sessions"]
+    assert set(session["methods"]) == set(METHODS)  # calibrated too: fitted on the first session
     maps = session["maps"]
     assert maps["scans_total"] == read_manifest(folders["loop"]).counts.lidar_scans > 150
     assert maps["scans"] >= 0.95 * maps["scans_total"]  # all but those outside a trajectory
@@ -114,6 +134,10 @@ def test_process_draws_and_scores_maps_of_a_session_with_lidar(
     }
     assert all(r["cpu_s"] > 0 for r in timed["slam_experiment"])
     html = (out / "report.html").read_text()
+    # bars, the best few, error over, pose over time, RPE, one per method; a map from the
+    # ground truth, one per method, one per SLAM experiment's run
+    _check_images(html, 5 + len(METHODS), 1 + len(maps["methods"]) + len(slam_maps))
+    _check_methods(session, out, folders["loop"], html)
     assert "SLAM from each odometry input" in html
     for name in slam_maps:
         assert f'alt="SLAM map: {name}"' in html
@@ -136,17 +160,7 @@ def test_process_draws_and_scores_maps_of_a_session_with_lidar(
     assert "Occupancy-grid" not in (tmp_path / "plain" / "report.html").read_text()
     assert plain["slam_experiment"] is None
     assert "SLAM from each" not in (tmp_path / "plain" / "report.html").read_text()
-    # --methods: only those run (and map); a name that is none is refused in one line
-    p = station(
-        "process", str(folders["loop"]), "--methods", "rotary,icp", "-o", str(tmp_path / "two")
-    )
-    assert p.returncode == 0, p.stderr
-    (two,) = json.loads((tmp_path / "two" / "results.json").read_text())["sessions"]
-    assert set(two["methods"]) == {"rotary", "icp"} and set(two["maps"]["methods"]) == {
-        "rotary",
-        "icp",
-    }
-    assert two["slam_experiment"] is None  # no SLAM method asked for: no experiment
+    # --methods (what runs is the first test's): a name that is none is refused in one line
     p = station("process", str(folders["loop"]), "--methods", "rotary,bogus", "-o", str(tmp_path))
     assert p.returncode == 2 and "unknown odometry method 'bogus'" in p.stderr
     assert "Traceback" not in p.stderr
