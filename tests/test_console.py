@@ -9,7 +9,9 @@ from __future__ import annotations
 import asyncio
 import json
 import math
+import os
 import re
+import signal
 import subprocess
 import sys
 import time
@@ -24,6 +26,7 @@ import pytest
 from shared.session import SessionReader
 from station.console.command import parse_listen
 from station.console.headless import CHROMIUM, launch
+from station.console.hub import PATTERN_LOST_S
 from station.console.livemap import PoseHistory
 from station.console.seat import Relay, Seat
 from tests.conftest import RobotLink, StallProbe, terminate, wait_for
@@ -478,3 +481,50 @@ def test_hostile_messages_leave_the_console_serving(console: Console, robot: Any
     assert "sessions" in kinds and "hello" in kinds
     assert drive(robot)["linear"] == 0.0
     assert console.proc.poll() is None
+
+
+def test_a_pattern_fails_when_the_robot_stops_answering(
+    console: Console, robot: Any, module_link: RobotLink
+) -> None:
+    """The robot's process frozen mid-pattern (SIGSTOP: its sockets stay open, nothing
+    answers): the pattern gives up after PATTERN_LOST_S with no drive answered, not at the
+    first reply that is over a second late; once the robot runs again it ends stopped."""
+    import aiohttp
+
+    ws_url = console.base.replace("http://", "ws://") + f"/ws?token={console.token}"
+    pid = module_link.proc.pid
+
+    async def go() -> tuple[float, str]:
+        async with (
+            aiohttp.ClientSession() as s,
+            s.ws_connect(ws_url, headers={"Origin": console.base}) as ws,
+        ):
+            await ws.send_str('{"type": "take"}')
+            await ws.send_str('{"type": "pattern", "name": "square"}')
+            deadline = time.monotonic() + 20
+            frozen_at: float | None = None
+            while time.monotonic() < deadline:
+                msg = await ws.receive_json(timeout=20)
+                if msg["type"] != "pattern":
+                    continue
+                if "end" in msg:
+                    assert frozen_at is not None, msg  # it ended before the robot froze
+                    return time.monotonic() - frozen_at, str(msg["end"])
+                if frozen_at is None and msg["t"] > 0.5:  # driving its first side
+                    os.kill(pid, signal.SIGSTOP)
+                    frozen_at = time.monotonic()
+            raise AssertionError("the pattern never ended")
+
+    assert drive(robot)["linear"] == 0.0
+    try:
+        took, end = _off_loop(go)
+    finally:
+        os.kill(pid, signal.SIGCONT)
+    assert end.startswith("failed: "), end
+    # one drive reply over 1 s late is ridden out: it fails only after ~3 s unanswered (a
+    # call in flight when the robot froze may have been sent up to 1 s before; a loaded
+    # machine only makes the wait longer)
+    assert took > PATTERN_LOST_S - 1.0 - 0.1, took
+    assert wait_stopped(robot, timeout=10.0), drive(robot)
+    assert console.proc.poll() is None
+    assert _http_status(console.url) == 200
