@@ -100,6 +100,40 @@ def robotd_popen(*args: str, **kw: object) -> subprocess.Popen[str]:
     )
 
 
+#: The test files that take longest, longest first (measured on 2 workers). ``make test``
+#: runs one file at a time on each xdist worker (``--dist loadfile``) in collection order
+#: (``--no-loadscope-reorder``: xdist would otherwise sort the files by their number of
+#: tests, which started the slowest files, with 2 tests each, last, on one worker while the
+#: other stood idle); starting these first leaves the short files to even out the end.
+SLOW_FILES = (
+    "test_report.py",
+    "test_process_parallel.py",
+    "test_groundtruth.py",
+    "test_dataset.py",
+    "test_learned.py",
+    "test_sessions.py",
+    "test_ros_bags.py",
+    "test_link.py",
+    "test_slam.py",
+    "test_lidar_methods.py",
+    "test_groundtruth_random_camera.py",
+    "test_drive.py",
+    "test_hostile_link.py",
+    "test_session_reader.py",
+    "test_hw_daemon_emulated.py",
+    "test_station_everyday.py",
+    "test_groundtruth_inputs.py",
+    "test_console.py",
+    "test_pull.py",
+)
+
+
+def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
+    """The slow files first, in SLOW_FILES' order; the rest after them as collected."""
+    rank = {name: k for k, name in enumerate(SLOW_FILES)}
+    items.sort(key=lambda item: rank.get(item.path.name, len(rank)))  # stable within a file
+
+
 @pytest.fixture
 def nocam_config(tmp_path: Path) -> Path:
     """The simulated rig without the camera (fast), for tests that do not look at frames."""
