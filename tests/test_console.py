@@ -517,14 +517,15 @@ def test_a_pattern_fails_when_the_robot_stops_answering(
 
     assert drive(robot)["linear"] == 0.0
     try:
-        took, end = _off_loop(go)
+        with StallProbe() as probe:
+            took, end = _off_loop(go)
     finally:
         os.kill(pid, signal.SIGCONT)
     assert end.startswith("failed: "), end
     # one drive reply over 1 s late is ridden out: it fails only after ~3 s unanswered (a
-    # call in flight when the robot froze may have been sent up to 1 s before; a loaded
-    # machine only makes the wait longer)
-    assert took > PATTERN_LOST_S - 1.0 - 0.1, took
+    # call in flight when the robot froze may have been sent up to 1 s before; a stall of
+    # the machine before the freeze may have made a reply late already)
+    assert took > PATTERN_LOST_S - 1.1 - probe.max_late_s, (took, probe.max_late_s)
     assert wait_stopped(robot, timeout=10.0), drive(robot)
     assert console.proc.poll() is None
     assert _http_status(console.url) == 200
