@@ -18,7 +18,10 @@ end's, on both sides (the local submap on the old one, and the old one on
 the local submap), and then agree with the graph: either with the current
 estimate (the graph already knows this place) or with another closure found
 shortly before (pairwise consistency, as Olson's: two wrong closures rarely
-agree on the same correction, two right ones always do).
+agree on the same correction, two right ones always do). A match that
+moves the graph must also fit with both sides widened to ten keyframes
+(:func:`wide_ratio`): a look-alike place fits over three keyframes, the path
+that led into it does not.
 """
 
 from __future__ import annotations
@@ -71,6 +74,7 @@ class ClosureParams:
     candidates: int = 5  # old submaps tried per keyframe
     spacing: float = 4.0  # m between the candidates' estimates
     pending: int = 30  # keyframes a closure waits for another to agree with it
+    wide: int = 10  # keyframes either side for a closure's wide check (see wide_ratio)
 
 
 def path_lengths(est: FloatArray) -> FloatArray:
@@ -181,6 +185,23 @@ def match(
     return c
 
 
+def wide_ratio(
+    points: list[FloatArray], keys: list[int], est: FloatArray, c: LoopClosure, p: ClosureParams
+) -> float:
+    """The fit ratio of closure c with both sides widened to ``p.wide`` keyframes.
+
+    A place that repeats (a four-way junction, a row of pillars) fits a wrong
+    closure over the three keyframes matched; the path that led there,
+    put where the closure says, lands across the old map's walls.
+    """
+    local = submap(points, keys, est, c.j, max(0, c.j - p.wide), c.j)
+    hi = min(c.j - p.min_gap, c.i + p.wide)
+    old = submap(points, keys, est, c.i, max(0, c.i - p.wide), hi)
+    if len(local) < 20 or len(old) < 20:
+        return 0.0
+    return Reference(Target(old), old).fit(transform(local, *c.measured)).ratio
+
+
 def _strong(c: LoopClosure) -> bool:
     return c.ratio >= STRONG[0] and c.share >= STRONG[1] and c.back >= STRONG[2]
 
@@ -206,7 +227,7 @@ class Verifier:
         turn = abs(d[2]) > math.radians(AGREE_DEG) + self.p.sigmas * sig[c.i, 1]
         if math.hypot(d[0], d[1]) > self.p.search_m + self.p.sigmas * sig[c.i, 0] or turn:
             return []
-        if self._fits_graph(c, est) or _strong(c):
+        if self.fits_graph(c, est) or _strong(c):
             return [c]
         for w in reversed(self.waiting):
             if self._agree(w, c, est, cum):
@@ -217,12 +238,12 @@ class Verifier:
 
     def recheck(self, est: FloatArray) -> list[LoopClosure]:
         """Waiting closures the graph agrees with now (after another closure moved it)."""
-        now = [w for w in self.waiting if self._fits_graph(w, est)]
+        now = [w for w in self.waiting if self.fits_graph(w, est)]
         self.waiting = [w for w in self.waiting if w not in now]
         return now
 
     @staticmethod
-    def _fits_graph(c: LoopClosure, est: FloatArray) -> bool:
+    def fits_graph(c: LoopClosure, est: FloatArray) -> bool:
         d = relative(c.measured, relative(tuple(est[c.i]), tuple(est[c.j])))
         return math.hypot(d[0], d[1]) <= AGREE_M and abs(math.degrees(d[2])) <= AGREE_DEG
 

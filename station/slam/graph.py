@@ -38,6 +38,7 @@ from station.slam.closures import (
     drift_sigmas,
     match,
     path_lengths,
+    wide_ratio,
 )
 from station.slam.edges import information, odometry_covariance, odometry_noise
 
@@ -45,6 +46,10 @@ Pose = tuple[float, float, float]
 
 REJECT_M = 0.3  # a closure still off by this much after optimisation is rejected
 REJECT_DEG = 5.0
+#: a closure that moves the graph must fit this well with both sides widened (wide_ratio).
+#: Measured on ACES, CSAIL and Orebro: false closures 0.41-0.66 (11 of 14), true ones
+#: 0.68-0.93 (2 of 16 below); the simulated floor's all 0.88 or more
+WIDE_RATIO = 0.7
 CAUCHY_K = 1.0  # the kernel's scale, in standard deviations
 
 
@@ -218,7 +223,11 @@ def graph_slam(
                 closures.append(c)
                 if c.accepted:  # it fits both ways: the graph or another closure must agree
                     c.accepted = False
-                    now = verifier.offer(c, est, cum, sig)
+                    # a closure that moves the graph must also fit widened (wide_ratio)
+                    wide = (
+                        1.0 if Verifier.fits_graph(c, est) else wide_ratio(points, keys, est, c, lp)
+                    )
+                    now = verifier.offer(c, est, cum, sig) if wide >= WIDE_RATIO else []
                     for v in now:
                         v.accepted = True
                         g.add_loop(v)
