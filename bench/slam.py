@@ -20,7 +20,7 @@ and peak memory are its own. Goals (issue 14): front end median <= 2 cm and
 <= 30 cm; graph >= 20 scans/s, rbpf >= 5 scans/s.
 
     python bench/slam.py [--logs aces,seattle] [--methods front,graph,rbpf,kiss]
-                         [--rbpf-scans N] [--jobs N]
+                         [--rbpf-scans N] [--jobs N] [--front-cache DIR]
 """
 
 from __future__ import annotations
@@ -238,6 +238,12 @@ def main() -> int:
     ap.add_argument("--one", nargs=2, metavar=("LOG", "METHOD"), help=argparse.SUPPRESS)
     ap.add_argument("--json", type=Path, help="also write the rows here")
     ap.add_argument("--jobs", type=int, default=1, help="children at once (each on one core)")
+    ap.add_argument(
+        "--front-cache",
+        type=Path,
+        help="keep the real logs' front-end results (and their CPU time, counted as before) "
+        "here and reuse them in later runs (rbpf alone then skips recomputing it)",
+    )
     args = ap.parse_args()
     if args.one:
         if hasattr(os, "sched_setaffinity"):
@@ -261,6 +267,8 @@ def main() -> int:
     # rbpf last: its child reuses the front end the graph's child left in the cache
     todo = [(log, m) for m in sorted(methods, key=lambda m: m == "rbpf") for log in logs]
     cache_dir = Path(tempfile.mkdtemp(prefix="slam-bench-"))
+    if args.front_cache:
+        args.front_cache.mkdir(parents=True, exist_ok=True)
     if args.sim_minutes > 0:
         console.print(f"simulating {args.sim_minutes:g} min of laps round a map-made floor ...")
         sim = sim_session(cache_dir, args.sim_minutes)
@@ -277,7 +285,8 @@ def main() -> int:
         while todo and len(running) < max(args.jobs, 1):
             log, m = todo.pop(0)
             cmd = [sys.executable, __file__, "--one", str(log), m]
-            cmd += ["--rbpf-scans", str(args.rbpf_scans), "--cache", str(cache_dir)]
+            fronts = args.front_cache if args.front_cache and log.is_file() else cache_dir
+            cmd += ["--rbpf-scans", str(args.rbpf_scans), "--cache", str(fronts)]
             core = {"BENCH_CORE": str(started)}
             out_path = cache_dir / f"out-{started}.txt"
             with out_path.open("wb") as out_f:  # a file, not a pipe: nothing blocks a child

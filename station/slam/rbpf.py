@@ -131,23 +131,42 @@ class _Local:
         )
         return np.asarray(self.logf.ravel()[iy * self.w + ix].sum(axis=1), dtype=np.float64)
 
-    def integrate(self, pose: Pose, pts: FloatArray) -> None:
-        """The scan at ``pose`` into the map: cells along beams free, end cells occupied."""
+    def integrate(self, pose: Pose, pts: FloatArray, rays: FloatArray | None = None) -> None:
+        """The scan at ``pose`` into the map: cells along beams free, end cells occupied.
+
+        ``rays`` are the beams' sample points in the sensor frame (:func:`beam_samples`),
+        the same for every particle, so computed once per scan.
+        """
+        if rays is None:
+            rays = beam_samples(pts)
         c, s = math.cos(pose[2]), math.sin(pose[2])
-        wx = pose[0] + c * pts[:, 0] - s * pts[:, 1]
-        wy = pose[1] + s * pts[:, 0] + c * pts[:, 1]
-        n = np.maximum((np.hypot(pts[:, 0], pts[:, 1]) / RES).astype(np.intp), 1)
-        f = np.repeat(n, n)
-        f = (np.arange(len(f)) - np.repeat(np.cumsum(n) - n, n)) / f  # 0..1 along each beam
-        b = np.repeat(np.arange(len(pts)), n)
-        fx, fy = self.cells(pose[0] + f * (wx[b] - pose[0]), pose[1] + f * (wy[b] - pose[1]))
-        ox, oy = self.cells(wx, wy)
-        delta = np.zeros_like(self.lo)
-        delta[fy, fx] = L_FREE
-        delta[oy, ox] = L_OCC  # an end cell is not also cleared by its own scan
-        touched = delta != 0
-        self.lo[touched] = np.clip(self.lo[touched] + delta[touched], L_MIN, L_MAX)
-        self.tm.write_patch(self.x0, self.y0, self.lo, touched)
+        fx, fy = self.cells(
+            pose[0] + c * rays[0] - s * rays[1], pose[1] + s * rays[0] + c * rays[1]
+        )
+        ox, oy = self.cells(
+            pose[0] + c * pts[:, 0] - s * pts[:, 1], pose[1] + s * pts[:, 0] + c * pts[:, 1]
+        )
+        # one byte per cell (free 1, end 2; an end cell is not also cleared by its own
+        # scan): a float delta over the whole patch cost three times as much
+        code = np.zeros(self.h * self.w, dtype=np.int8)
+        code[fy * self.w + fx] = 1
+        code[oy * self.w + ox] = 2
+        idx = np.flatnonzero(code != 0)  # (nonzero on bool is several times faster than int8)
+        lo = self.lo.reshape(-1)
+        lo[idx] = np.clip(lo[idx] + _DELTA[code[idx]], L_MIN, L_MAX)
+        self.tm.write_cells(self.x0, self.y0, self.lo, idx)
+
+
+_DELTA = np.array([0.0, L_FREE, L_OCC], dtype=np.float32)
+
+
+def beam_samples(pts: FloatArray) -> FloatArray:
+    """Points every cell along each beam from the sensor (0 included, the end excluded), 2 x n."""
+    n = np.maximum((np.hypot(pts[:, 0], pts[:, 1]) / RES).astype(np.intp), 1)
+    f = np.repeat(n, n)
+    f = (np.arange(len(f)) - np.repeat(np.cumsum(n) - n, n)) / f  # 0..1 along each beam
+    b = np.repeat(np.arange(len(pts)), n)
+    return np.vstack((f * pts[b, 0], f * pts[b, 1]))
 
 
 _STEPS = np.array([(dx, dy, dt) for dx in (-1, 0, 1) for dy in (-1, 0, 1) for dt in (-1, 0, 1)])
@@ -334,10 +353,11 @@ def rbpf_slam(
         else:
             for p, wi in zip(ps, w, strict=True):
                 p.logw = math.log(max(float(wi), 1e-300))
+        rays = beam_samples(pts)
         for p in ps:
             if len(pts):
                 local = p.local if p.local is not None else _Local(p.map, p.pose, pts)
-                local.integrate(p.pose, pts)
+                local.integrate(p.pose, pts, rays)
             p.local = None
             p.path.append(p.pose)
         updates.append(k)

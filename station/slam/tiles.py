@@ -54,19 +54,24 @@ class TileMap:
                 ]
         return out
 
-    def write_patch(self, x0: int, y0: int, patch: np.ndarray, touched: np.ndarray) -> None:
-        """Store ``patch`` (cells from ``(x0, y0)``) back, into the tiles ``touched`` marks only.
+    def write_cells(self, x0: int, y0: int, patch: np.ndarray, idx: np.ndarray) -> None:
+        """Store ``patch`` (cells from ``(x0, y0)``) back into the tiles holding cells ``idx``.
 
-        Untouched tiles stay shared; a touched one is copied first if shared.
+        ``idx`` are the changed cells, flat in ``patch``. Untouched tiles stay shared;
+        a touched one is copied first if shared.
         """
         h, w = patch.shape
-        for ty in range(y0 // TILE, (y0 + h - 1) // TILE + 1):
-            for tx in range(x0 // TILE, (x0 + w - 1) // TILE + 1):
-                ax, ay = max(x0, tx * TILE), max(y0, ty * TILE)
-                bx, by = min(x0 + w, (tx + 1) * TILE), min(y0 + h, (ty + 1) * TILE)
-                if not touched[ay - y0 : by - y0, ax - x0 : bx - x0].any():
-                    continue
-                t = self._writable((tx, ty))
-                t[ay - ty * TILE : by - ty * TILE, ax - tx * TILE : bx - tx * TILE] = patch[
-                    ay - y0 : by - y0, ax - x0 : bx - x0
-                ]
+        tx0, ty0 = x0 // TILE, y0 // TILE
+        ntx = (x0 + w - 1) // TILE + 1 - tx0
+        rows = idx // w
+        hit = np.zeros(((y0 + h - 1) // TILE + 1 - ty0) * ntx, dtype=bool)
+        hit[((rows + y0) // TILE - ty0) * ntx + (idx - rows * w + x0) // TILE - tx0] = True
+        for flat in np.flatnonzero(hit):
+            ty, tx = divmod(int(flat), ntx)
+            ty, tx = ty + ty0, tx + tx0
+            ax, ay = max(x0, tx * TILE), max(y0, ty * TILE)
+            bx, by = min(x0 + w, (tx + 1) * TILE), min(y0 + h, (ty + 1) * TILE)
+            t = self._writable((tx, ty))
+            t[ay - ty * TILE : by - ty * TILE, ax - tx * TILE : bx - tx * TILE] = patch[
+                ay - y0 : by - y0, ax - x0 : bx - x0
+            ]
