@@ -222,7 +222,12 @@ def _search(fld: _Local, guess: Pose, pts: FloatArray) -> list[Pose]:
 
 
 def _robust_step(
-    lead: Particle, step: Pose, pts: FloatArray, sub: FloatArray, cv: Pose | None
+    lead: Particle,
+    step: Pose,
+    pts: FloatArray,
+    sub: FloatArray,
+    cv: Pose | None,
+    search: bool = True,
 ) -> Pose:
     """The odometry step, corrected by matching against the leading particle's map.
 
@@ -245,7 +250,9 @@ def _robust_step(
         if sc > base_s:
             base, base_s, best, best_s = p, sc, p, sc
     # (every heading was tried too: it turned corridors round as often as it mended a turn)
-    for start in _search(fld, guess, sub):
+    # a step the front end verified is not searched: on ACES the search swapped good steps
+    # for a repeat of the corridor a metre on (ATE 8.3 m with it, 1.4 m without)
+    for start in _search(fld, guess, sub) if search else []:
         p, sc = _hill_climb(fld, start, sub)
         if sc > best_s:
             best, best_s = p, sc
@@ -266,6 +273,7 @@ def rbpf_slam(
     update_deg: float = 10.0,
     noise: tuple[float, float, float, float] = (0.1, 0.1, 0.1, 0.1),
     robust: bool = True,
+    flagged: list[bool] | None = None,
     t_ns: np.ndarray | None = None,
     update_s: float = 0.9,
     progress: Callable[[int, int], None] | None = None,
@@ -274,6 +282,8 @@ def rbpf_slam(
 
     ``noise`` is GMapping's (srr, srt, str, stt): translation noise per metre
     moved and per radian turned, rotation noise per metre and per radian.
+    ``flagged`` (per match k -> k + 1: its fit check failed) limits the step's
+    grid search to the updates whose steps hold an unverified match.
     """
     rng = np.random.default_rng(seed)
     pts_all = []
@@ -289,6 +299,7 @@ def rbpf_slam(
     updates = [0]
     resamples = 0
     last_odom: Pose = start
+    last_k = 0  # the scan of the last update
     last_t = 0 if t_ns is None else int(t_ns[0])
     cv: Pose | None = None  # the last update's step, when it was one scan before
     srr, srt, str_, stt = noise
@@ -311,7 +322,11 @@ def rbpf_slam(
         sub = pts[:: max(1, len(pts) // MATCH_POINTS)]
         if len(sub) >= 10 and robust:
             lead = max(ps, key=lambda p: p.logw)
-            step = _robust_step(lead, step, pts, sub, cv)
+            # search only where a match since the last update failed its fit check (or
+            # when nothing checked the odometry)
+            doubt = flagged is None or any(flagged[last_k:k])
+            step = _robust_step(lead, step, pts, sub, cv, search=doubt)
+        last_k = k
         cv = step
         st = (srr * dist + srt * turn, srr * dist + srt * turn, str_ * dist + stt * turn)
         for p in ps:

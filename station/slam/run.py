@@ -135,7 +135,8 @@ def run_slam(
     t_ns = np.asarray(t_ns, dtype=np.int64)
     progress = progress or PROGRESS
     t0 = time.perf_counter()
-    if method == "rbpf" and odometry is not None and front is None:
+    unchecked = method == "rbpf" and odometry is not None and front is None
+    if unchecked and odometry is not None:
         # as GMapping in the paper: the filter's own scan matching on the odometry given,
         # no ICP front end in between (that is the LiDAR-only input, odometry none)
         front = (_held(odometry, t_ns), [False] * (len(scans) - 1), 0)
@@ -166,7 +167,15 @@ def run_slam(
     else:
         from station.slam.rbpf import rbpf_slam
 
-        r = rbpf_slam(mapped, fp, particles=particles, seed=seed, t_ns=t_ns, progress=progress)
+        r = rbpf_slam(
+            mapped,
+            fp,
+            particles=particles,
+            seed=seed,
+            t_ns=t_ns,
+            progress=progress,
+            flagged=None if unchecked else flagged,
+        )
         poses = r.poses
         res.neff = [round(v, 2) for v in r.neff]
         res.resamples = r.resamples
