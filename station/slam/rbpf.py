@@ -10,7 +10,9 @@ passed, as GMapping's linearUpdate / angularUpdate / temporalUpdate):
    climb from it and from constant velocity, and from the best poses of a
    grid search within 2.5 m and 20 degrees; a searched pose replaces it
    only when it scores clearly better (the front end's wrong steps in
-   corridors are a metre or two long, beyond the hill climb's basin);
+   corridors are a metre or two long, beyond the hill climb's basin). The
+   search runs only where a front-end match since the last update failed
+   its fit check, or on odometry nothing checked;
 2. proposal: each particle draws its step around that one (GMapping's
    motion noise) and refines it by scan matching against its *own* map: a
    hill climb over (x, y, theta) on the scan's likelihood, all candidate
