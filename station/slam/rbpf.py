@@ -10,7 +10,9 @@ passed, as GMapping's linearUpdate / angularUpdate / temporalUpdate):
    climb from it and from constant velocity, and from the best poses of a
    grid search within 2.5 m and 20 degrees; a searched pose replaces it
    only when it scores clearly better (the front end's wrong steps in
-   corridors are a metre or two long, beyond the hill climb's basin);
+   corridors are a metre or two long, beyond the hill climb's basin). The
+   search runs only where a front-end match since the last update failed
+   its fit check, or on odometry nothing checked;
 2. proposal: each particle draws its step around that one (GMapping's
    motion noise) and refines it by scan matching against its *own* map: a
    hill climb over (x, y, theta) on the scan's likelihood, all candidate
@@ -131,23 +133,42 @@ class _Local:
         )
         return np.asarray(self.logf.ravel()[iy * self.w + ix].sum(axis=1), dtype=np.float64)
 
-    def integrate(self, pose: Pose, pts: FloatArray) -> None:
-        """The scan at ``pose`` into the map: cells along beams free, end cells occupied."""
+    def integrate(self, pose: Pose, pts: FloatArray, rays: FloatArray | None = None) -> None:
+        """The scan at ``pose`` into the map: cells along beams free, end cells occupied.
+
+        ``rays`` are the beams' sample points in the sensor frame (:func:`beam_samples`),
+        the same for every particle, so computed once per scan.
+        """
+        if rays is None:
+            rays = beam_samples(pts)
         c, s = math.cos(pose[2]), math.sin(pose[2])
-        wx = pose[0] + c * pts[:, 0] - s * pts[:, 1]
-        wy = pose[1] + s * pts[:, 0] + c * pts[:, 1]
-        n = np.maximum((np.hypot(pts[:, 0], pts[:, 1]) / RES).astype(np.intp), 1)
-        f = np.repeat(n, n)
-        f = (np.arange(len(f)) - np.repeat(np.cumsum(n) - n, n)) / f  # 0..1 along each beam
-        b = np.repeat(np.arange(len(pts)), n)
-        fx, fy = self.cells(pose[0] + f * (wx[b] - pose[0]), pose[1] + f * (wy[b] - pose[1]))
-        ox, oy = self.cells(wx, wy)
-        delta = np.zeros_like(self.lo)
-        delta[fy, fx] = L_FREE
-        delta[oy, ox] = L_OCC  # an end cell is not also cleared by its own scan
-        touched = delta != 0
-        self.lo[touched] = np.clip(self.lo[touched] + delta[touched], L_MIN, L_MAX)
-        self.tm.write_patch(self.x0, self.y0, self.lo, touched)
+        fx, fy = self.cells(
+            pose[0] + c * rays[0] - s * rays[1], pose[1] + s * rays[0] + c * rays[1]
+        )
+        ox, oy = self.cells(
+            pose[0] + c * pts[:, 0] - s * pts[:, 1], pose[1] + s * pts[:, 0] + c * pts[:, 1]
+        )
+        # one byte per cell (free 1, end 2; an end cell is not also cleared by its own
+        # scan): a float delta over the whole patch cost three times as much
+        code = np.zeros(self.h * self.w, dtype=np.int8)
+        code[fy * self.w + fx] = 1
+        code[oy * self.w + ox] = 2
+        idx = np.flatnonzero(code != 0)  # (nonzero on bool is several times faster than int8)
+        lo = self.lo.reshape(-1)
+        lo[idx] = np.clip(lo[idx] + _DELTA[code[idx]], L_MIN, L_MAX)
+        self.tm.write_cells(self.x0, self.y0, self.lo, idx)
+
+
+_DELTA = np.array([0.0, L_FREE, L_OCC], dtype=np.float32)
+
+
+def beam_samples(pts: FloatArray) -> FloatArray:
+    """Points every cell along each beam from the sensor (0 included, the end excluded), 2 x n."""
+    n = np.maximum((np.hypot(pts[:, 0], pts[:, 1]) / RES).astype(np.intp), 1)
+    f = np.repeat(n, n)
+    f = (np.arange(len(f)) - np.repeat(np.cumsum(n) - n, n)) / f  # 0..1 along each beam
+    b = np.repeat(np.arange(len(pts)), n)
+    return np.vstack((f * pts[b, 0], f * pts[b, 1]))
 
 
 _STEPS = np.array([(dx, dy, dt) for dx in (-1, 0, 1) for dy in (-1, 0, 1) for dt in (-1, 0, 1)])
@@ -203,7 +224,12 @@ def _search(fld: _Local, guess: Pose, pts: FloatArray) -> list[Pose]:
 
 
 def _robust_step(
-    lead: Particle, step: Pose, pts: FloatArray, sub: FloatArray, cv: Pose | None
+    lead: Particle,
+    step: Pose,
+    pts: FloatArray,
+    sub: FloatArray,
+    cv: Pose | None,
+    search: bool = True,
 ) -> Pose:
     """The odometry step, corrected by matching against the leading particle's map.
 
@@ -226,7 +252,9 @@ def _robust_step(
         if sc > base_s:
             base, base_s, best, best_s = p, sc, p, sc
     # (every heading was tried too: it turned corridors round as often as it mended a turn)
-    for start in _search(fld, guess, sub):
+    # a step the front end verified is not searched: on ACES the search swapped good steps
+    # for a repeat of the corridor a metre on (ATE 8.3 m with it, 1.4 m without)
+    for start in _search(fld, guess, sub) if search else []:
         p, sc = _hill_climb(fld, start, sub)
         if sc > best_s:
             best, best_s = p, sc
@@ -247,6 +275,7 @@ def rbpf_slam(
     update_deg: float = 10.0,
     noise: tuple[float, float, float, float] = (0.1, 0.1, 0.1, 0.1),
     robust: bool = True,
+    flagged: list[bool] | None = None,
     t_ns: np.ndarray | None = None,
     update_s: float = 0.9,
     progress: Callable[[int, int], None] | None = None,
@@ -255,6 +284,8 @@ def rbpf_slam(
 
     ``noise`` is GMapping's (srr, srt, str, stt): translation noise per metre
     moved and per radian turned, rotation noise per metre and per radian.
+    ``flagged`` (per match k -> k + 1: its fit check failed) limits the step's
+    grid search to the updates whose steps hold an unverified match.
     """
     rng = np.random.default_rng(seed)
     pts_all = []
@@ -270,6 +301,7 @@ def rbpf_slam(
     updates = [0]
     resamples = 0
     last_odom: Pose = start
+    last_k = 0  # the scan of the last update
     last_t = 0 if t_ns is None else int(t_ns[0])
     cv: Pose | None = None  # the last update's step, when it was one scan before
     srr, srt, str_, stt = noise
@@ -292,7 +324,11 @@ def rbpf_slam(
         sub = pts[:: max(1, len(pts) // MATCH_POINTS)]
         if len(sub) >= 10 and robust:
             lead = max(ps, key=lambda p: p.logw)
-            step = _robust_step(lead, step, pts, sub, cv)
+            # search only where a match since the last update failed its fit check (or
+            # when nothing checked the odometry)
+            doubt = flagged is None or any(flagged[last_k:k])
+            step = _robust_step(lead, step, pts, sub, cv, search=doubt)
+        last_k = k
         cv = step
         st = (srr * dist + srt * turn, srr * dist + srt * turn, str_ * dist + stt * turn)
         for p in ps:
@@ -334,10 +370,11 @@ def rbpf_slam(
         else:
             for p, wi in zip(ps, w, strict=True):
                 p.logw = math.log(max(float(wi), 1e-300))
+        rays = beam_samples(pts)
         for p in ps:
             if len(pts):
                 local = p.local if p.local is not None else _Local(p.map, p.pose, pts)
-                local.integrate(p.pose, pts)
+                local.integrate(p.pose, pts, rays)
             p.local = None
             p.path.append(p.pose)
         updates.append(k)
