@@ -358,3 +358,22 @@ def test_graph_closes_the_loops_of_a_real_log() -> None:
     assert wrong <= len(acc) // 10
     assert ate(res.trajectory) < 0.6 * ate(res.front)
     assert ate(res.trajectory) < 0.2
+
+
+def test_corridor_after_turns_on_the_spot_keeps_the_straight_steps_prior() -> None:
+    """ACES scans 300-325: four keyframes turning on the spot (~0 m, 30 deg each), then six
+    metre-long steps down a featureless corridor, each ambiguous along it. Their prior along
+    the corridor is the median of the last straight steps, not of the turns: with one prior
+    for both, all six were kept at zero motion (1.0-1.2 m off each)."""
+    scans = read_carmen(need(ACES)).scans[300:326]
+    t = scan_times_ns(scans)
+    ref = np.array([s.pose for s in scans])
+    lo = icp_odometry(scans, t, mode="scan_to_scan", robust=True)
+    e = _pair_errors(ref, _xyt(lo.trajectory))
+    amb = np.flatnonzero(lo.ambiguous)
+    print(f"aces 300-326: ambiguous {amb.tolist()}, errors {e[amb].round(2)}, max {e.max():.2f}")
+    # measured: pairs 14-19 (scans 314-320) ambiguous, 0.01-0.09 m off; with one prior for
+    # turns and straight steps, 15-17 ambiguous and 1.0-1.2 m off
+    assert len(amb) >= 3  # the corridor is there, and flagged
+    assert np.all(e[amb] < 0.3)
+    assert np.mean(e > 0.2) < 0.05

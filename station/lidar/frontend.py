@@ -21,9 +21,10 @@ by the points landing on the reference's blurred walls, as in real-time
 correlative scan matching) whose best few poses are refined by ICP. The
 most points on walls wins (ties to the earlier start); a match whose best
 fit still fails is flagged (``ok`` is False), not trusted. A match with a
-weak direction (a corridor) is slid along it; where a fit as good lies far
-along it the match is *ambiguous* and keeps the prior's position along it,
-with a covariance inflated along it.
+weak direction (a corridor) is slid along it, and ICP settles the prior's
+place along it; where a fit as good lies far along it the match is
+*ambiguous* and keeps the prior's position along it (or the minimum nearest
+it), with a covariance inflated along it.
 """
 
 from __future__ import annotations
@@ -59,6 +60,7 @@ LINE_STEP = 0.2  # m: the slide's offsets, every LINE_STEP up to 2.4 m either wa
 LINE_OFFSETS = LINE_STEP * np.concatenate((-np.arange(12.0, 0.0, -1.0), np.arange(1.0, 13.0)))
 LINE_GAIN = 0.03  # a slid pose re-matched when its share beats the match's by this
 AMBIGUOUS_M = 0.4  # an as-good share this far along the weak direction: ambiguous
+SETTLE_GAP = 0.15  # a far offset this close to the fit's share is settled by ICP
 SEARCH_SHARE = 0.6  # a passing fit below this share still tries the search
 STAND_M = 0.1  # a prior step shorter than this is a robot standing still
 COS_ALONG = math.cos(math.radians(30.0))  # a prior within this of the weak direction
@@ -271,7 +273,7 @@ def robust_match(
     *,
     search: bool = True,
     starts: Sequence[tuple[Pose, str]] = (),
-    prior: Pose | None = None,
+    prior: Pose | Callable[[float], Pose] | None = None,
 ) -> RobustMatch:
     """Match ``src`` onto ``ref`` from ``guess``, trying harder only when the fit fails.
 
@@ -285,9 +287,11 @@ def robust_match(
     ``SHARE_TIE`` of that the earliest start (the guess first) does: in a
     corridor zero motion fits as well as the true step, and only the guess
     knows the robot moved. Where the slide finds an equally good fit far
-    along the weak direction, the match is *ambiguous*: the guess's position
-    along that direction is kept (``prior``'s, the guess's when None: no
-    sliding), and the covariance is inflated along it.
+    along the weak direction (the prior's place along it included, and
+    minima there settled by ICP), the match is *ambiguous*: the guess's
+    position along that direction is kept (``prior``'s, the guess's when
+    None; a callable gives the prior for the match's rotation), or the
+    minimum nearest it, and the covariance is inflated along it.
     """
     tried: list[tuple[IcpResult, Fit, str]] = []
 
@@ -336,21 +340,68 @@ def robust_match(
             prof = _line_profile(src, ref, best)
     if prof is not None and fit.ok:
         u, offs, shares = prof
-        far = np.abs(offs) >= AMBIGUOUS_M
-        to = guess if prior is None else prior
-        if np.any(shares[far] >= fit.share - SHARE_TIE) and _along(to, u):
+        to = guess if prior is None else prior(best.theta) if callable(prior) else prior
+        s = (to[0] - best.x) * u[0] + (to[1] - best.y) * u[1]
+        # the profile slides the scan rigidly: a second minimum a metre along shows its
+        # share only once ICP has settled it there (measured on ACES: 0.75 slid, 0.87
+        # settled, against 0.86 at the result), and ICP from the guess slides metres
+        # along a corridor (Infinite Corridor: 8.5 m). So the prior's place along the
+        # corridor and the profile's best far offset are settled by ICP and compared too
+        others = _far_minima(src, ref, best, fit, u, offs, shares, s, match)
+        tied = np.concatenate((offs[shares >= fit.share - SHARE_TIE], [o for o, _ in others]))
+        if np.any(np.abs(tied) >= AMBIGUOUS_M):
             # equally good far along the corridor: keep the prior's position along it
             weak = u
-            s = (to[0] - best.x) * u[0] + (to[1] - best.y) * u[1]
             # two walls a step apart (a profile with two peaks) are no featureless
             # corridor: the peak nearest the prior, not the valley between them
-            near = np.concatenate(([0.0], offs[shares >= fit.share - SHARE_TIE]))
+            near = np.concatenate(([0.0], tied))
             c = float(near[np.argmin(np.abs(near - s))])
-            s = s if abs(c - s) <= LINE_STEP else c
-            best = dataclasses.replace(best, x=best.x + s * u[0], y=best.y + s * u[1])
+            settled = [r for o, r in others if o == c]
+            if settled and abs(c - s) > LINE_STEP:
+                best = settled[0]  # a minimum of its own, settled by ICP
+            else:
+                # where the prior cannot place it (a step across the corridor says nothing
+                # along it), the minimum nearest it
+                s = s if abs(c - s) <= LINE_STEP and _along(to, u) else c
+                best = dataclasses.replace(best, x=best.x + s * u[0], y=best.y + s * u[1])
             fit = ref.fit(transform(src, best.x, best.y, best.theta))
     cov = _covariance(best, len(src), weak)
     return RobustMatch(best, fit, name, len(tried), weak is not None, cov)
+
+
+def _far_minima(
+    src: FloatArray,
+    ref: Reference,
+    best: IcpResult,
+    fit: Fit,
+    u: tuple[float, float],
+    offs: FloatArray,
+    shares: FloatArray,
+    s: float,
+    match: Callable[[FloatArray, Target, Pose], IcpResult],
+) -> list[tuple[float, IcpResult]]:
+    """Minima far along ``u`` that fit as well as ``best``, settled by ICP: (offset, result).
+
+    Tried from the prior's offset ``s`` and from the profile's best offset at
+    least ``AMBIGUOUS_M`` away when it comes within ``SETTLE_GAP`` of the fit.
+    """
+    far = np.abs(offs) >= AMBIGUOUS_M
+    starts = [s] if abs(s) >= AMBIGUOUS_M else []  # ICP slides metres: no bound
+    if np.any(far):
+        k = int(np.argmax(np.where(far, shares, -1.0)))
+        promising = shares[k] >= fit.share - SETTLE_GAP
+        if promising and all(abs(offs[k] - o) > LINE_STEP for o in starts):
+            starts.append(float(offs[k]))
+    out: list[tuple[float, IcpResult]] = []
+    for o in starts:
+        r = match(src, ref.target, (best.x + o * u[0], best.y + o * u[1], best.theta))
+        at = (r.x - best.x) * u[0] + (r.y - best.y) * u[1]
+        off_line = abs((r.x - best.x) * u[1] - (r.y - best.y) * u[0])
+        if abs(at) < AMBIGUOUS_M or off_line > AMBIGUOUS_M or abs(r.theta - best.theta) > 0.1:
+            continue  # back in the result's basin, or off the corridor's line
+        if ref.share(transform(src, r.x, r.y, r.theta)) >= fit.share - SHARE_TIE:
+            out.append((float(at), r))
+    return out
 
 
 def _good(f: Fit) -> bool:

@@ -103,6 +103,12 @@ RESKEW_M = 2e-3
 #: an ambiguous match (a corridor) keeps the median of this many last verified steps along
 #: its weak direction: one wrong step that looked verified must not become the prior
 STEADY_STEPS = 5
+#: ... of the steps turning as much as the match, more or less than this (rad): a turn on the
+#: spot says nothing of the speed along the corridor that follows it (ACES: four such keyframes,
+#: then six metre-long steps down a featureless corridor all kept at zero), and a straight
+#: step nothing of a turn (ACES: turns on the spot put a metre forward)
+STEADY_TURN = math.radians(15.0)
+STEADY_KIND = 3  # ... when it has this many steps of the match's kind (else all of them)
 #: ICP iterations of the last gate at most (see icp.COARSE_MAX_ITER)
 MAX_ITER = 20
 
@@ -147,6 +153,21 @@ def voxel_means(points: FloatArray, cell: float) -> FloatArray:
             np.bincount(inverse, points[:, 1]) / count,
         )
     )
+
+
+def _steady_prior(steady: dict[bool | None, deque[Pose]]) -> Callable[[float], Pose]:
+    """The prior step for a match turning by a given angle: the median of its kind's steps.
+
+    Of all last steps (``steady[None]``) while its kind has fewer than
+    ``STEADY_KIND`` (two turns, one on the spot and one driving, are no median).
+    """
+
+    def prior(theta: float) -> Pose:
+        kind = steady[abs(theta) >= STEADY_TURN]
+        m = np.median(np.array(kind if len(kind) >= STEADY_KIND else steady[None]), axis=0)
+        return float(m[0]), float(m[1]), float(m[2])
+
+    return prior
 
 
 def icp_odometry(
@@ -210,7 +231,9 @@ def icp_odometry(
     # step. A corridor's ambiguous or failed match must not become the next guess, or one
     # zero step along a corridor makes every following one zero too
     trusted: Pose = (0.0, 0.0, 0.0)
-    steady: deque[Pose] = deque(maxlen=STEADY_STEPS)  # the last verified steps
+    # the last verified steps, straight and turning apart: a keyframed log keeps a scan per
+    # metre straight on and per 20-30 degrees on the spot, and each is the other's poor prior
+    steady = {kind: deque[Pose](maxlen=STEADY_STEPS) for kind in (False, True, None)}
     prev_pts = points(scans[0], velocity)
     window: deque[FloatArray] = deque([prev_pts], maxlen=map_scans)
     for k in range(1, len(scans)):
@@ -225,10 +248,9 @@ def icp_odometry(
             # 20 degrees at any speed, and constant velocity over an interval four times
             # the last one turns a 30-degree step into 120 degrees
             step, starts = trusted, [(cv, "velocity")]
-        prior: Pose | None = None  # the guess's: the source's odometry knows best
-        if steady and odom is None:
-            m = np.median(np.array(steady), axis=0)
-            prior = (float(m[0]), float(m[1]), float(m[2]))
+        prior: Callable[[float], Pose] | None = None  # the guess's: the odometry knows best
+        if odom is None and steady[None]:
+            prior = _steady_prior(steady)
         if heading is not None and heading.covers(a.t_ns, b.t_ns):
             step = (step[0], step[1], heading.change(a.t_ns, b.t_ns))
         guess = se2_params(se2_matrix(*poses[-1]) @ se2_matrix(*step))
@@ -267,7 +289,8 @@ def icp_odometry(
                 pose = guess  # a failed match: keep the guess, do not chain the failure
             elif not robust or not flagged[-1]:
                 trusted = relative(poses[-1], pose)
-                steady.append(trusted)
+                steady[abs(trusted[2]) >= STEADY_TURN].append(trusted)
+                steady[None].append(trusted)
         velocity = twist(relative(poses[-1], pose), dt)
         poses.append(pose)
         if len(pts) >= 3:
