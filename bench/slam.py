@@ -7,7 +7,8 @@ KISS-ICP as the front-end baseline (scans stacked in three layers, z = -0.5,
 0, 0.5 m, so its 3-D registration is constrained; no guess, as ours):
 
 - consecutive-scan error against the corrected poses: translation median and
-  p95 (cm), rotation median (deg), share of pairs off by more than 20 cm;
+  p95 (cm), rotation median (deg), share of pairs off by more than 20 cm (for the
+  front end also among the pairs it did not flag);
 - ATE (RMSE after an SE(2) fit) against the corrected poses;
 - map agreement both ways with the map from the corrected poses (5 cm cells,
   occupied cells within one cell);
@@ -126,7 +127,7 @@ def one(
         tr = fe[0]
         fest = np.column_stack((tr.x, tr.y, tr.theta))
         if method in ("front", "graph"):
-            runs.append(("front", fest, t_front, {"flagged": sum(fe[1])}))
+            runs.append(("front", fest, t_front, {"flagged": sum(fe[1]), "flags": fe[1]}))
         if method != "front":
             r = run_slam(scans, t, method, particles=30, front=fe)
             est = np.column_stack((r.trajectory.x, r.trajectory.y, r.trajectory.theta))
@@ -202,6 +203,10 @@ def _row(
         er.append(abs(math.degrees(d[2])))
     gt = Trajectory(t, ref[:, 0], ref[:, 1], np.unwrap(ref[:, 2]))
     e = Trajectory(t, est[:, 0], est[:, 1], np.unwrap(est[:, 2]))
+    flags = extra.pop("flags", None)  # the front end's: its share off among the unflagged too
+    if isinstance(flags, list) and len(flags) == len(et):
+        keep = ~np.array(flags, dtype=bool)
+        extra["off20_unflagged"] = float(np.mean(np.array(et)[keep] > 0.2)) if keep.any() else 0.0
     al = align_se2(gt, e).apply(e)
     ate = float(np.sqrt(np.mean((al.x - gt.x) ** 2 + (al.y - gt.y) ** 2)))
     ref_grid = OccupancyGrid.from_scans(scans, [(float(a), float(b), float(c)) for a, b, c in ref])
@@ -331,6 +336,7 @@ def _table(console: Console, rows: list[dict[str, Any]], rbpf_scans: int) -> Non
         "median cm / deg",
         "p95 cm",
         "off > 20 cm",
+        "unflagged off",
         "ATE m",
         "map est>ref / ref>est",
         "scans/s",
@@ -347,6 +353,7 @@ def _table(console: Console, rows: list[dict[str, Any]], rbpf_scans: int) -> Non
             f"{row['med_cm']:.2f} / {row['med_deg']:.2f}",
             f"{row['p95_cm']:.1f}",
             f"{100 * float(row['off20']):.1f} %",
+            f"{100 * float(row['off20_unflagged']):.1f} %" if "off20_unflagged" in row else "",
             f"{row['ate_m']:.3f}",
             f"{100 * float(row['map_est_in_ref']):.1f} / "
             f"{100 * float(row['map_ref_in_est']):.1f} %",
