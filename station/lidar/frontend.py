@@ -397,7 +397,8 @@ def _far_minima(
         r = match(src, ref.target, (best.x + o * u[0], best.y + o * u[1], best.theta))
         at = (r.x - best.x) * u[0] + (r.y - best.y) * u[1]
         off_line = abs((r.x - best.x) * u[1] - (r.y - best.y) * u[0])
-        if abs(at) < AMBIGUOUS_M or off_line > AMBIGUOUS_M or abs(r.theta - best.theta) > 0.1:
+        turned = abs(math.remainder(r.theta - best.theta, 2 * math.pi)) > 0.1
+        if abs(at) < AMBIGUOUS_M or off_line > AMBIGUOUS_M or turned:
             continue  # back in the result's basin, or off the corridor's line
         if ref.share(transform(src, r.x, r.y, r.theta)) >= fit.share - SHARE_TIE:
             out.append((float(at), r))
