@@ -23,16 +23,8 @@ demo: $(STAMP)
 test: $(STAMP)
 	$(PY) -m ruff check .
 	$(PY) -m ruff format --check .
-	@# mypy beside the tests (49 s cold): the two test workers leave about a third of the two
-	@# cores idle (they wait on sockets and daemons); the tests' slow files start first
-	@# (tests/conftest.py), and a failure of either fails the target.
-	@types_log=$$(mktemp); \
-	$(PY) -m mypy > "$$types_log" 2>&1 & types_pid=$$!; \
-	echo "$(PY) -m mypy (beside the tests)"; \
-	echo "$(PY) -m pytest -q -n 2 --dist loadfile --no-loadscope-reorder"; \
-	$(PY) -m pytest -q -n 2 --dist loadfile --no-loadscope-reorder; tests=$$?; \
-	wait $$types_pid; types=$$?; cat "$$types_log"; rm -f "$$types_log"; \
-	[ $$tests -eq 0 ] && [ $$types -eq 0 ]
+	$(PY) -m mypy
+	$(PY) -m pytest -q -n 2 --dist loadfile --no-loadscope-reorder  # slow files first: tests/conftest.py
 
 bench: $(STAMP)
 	$(PY) bench/sampler.py
