@@ -58,6 +58,8 @@ from scipy.spatial import cKDTree
 
 from station.lidar.scans import FloatArray
 
+Pose = tuple[float, float, float]
+
 METHODS = ("point_to_point", "point_to_line")
 DEGENERACY_THRESHOLD = 0.02  # below this eigenvalue ratio a match is flagged degenerate
 COARSE_TOL = 1e-3  # m and rad: convergence of every gate but the last
@@ -100,6 +102,13 @@ def se2_matrix(x: float, y: float, theta: float) -> FloatArray:
 
 def se2_params(m: FloatArray) -> tuple[float, float, float]:
     return float(m[0, 2]), float(m[1, 2]), math.atan2(m[1, 0], m[0, 0])
+
+
+def _compose(dx: float, dy: float, dth: float, x: float, y: float, th: float) -> Pose:
+    """``se2_params(se2_matrix(dx, dy, dth) @ se2_matrix(x, y, th))`` in floats (no arrays)."""
+    c, s = math.cos(dth), math.sin(dth)
+    c2, s2 = math.cos(th), math.sin(th)
+    return c * x - s * y + dx, s * x + c * y + dy, math.atan2(s * c2 + c * s2, c * c2 - s * s2)
 
 
 def transform(points: FloatArray, x: float, y: float, theta: float) -> FloatArray:
@@ -152,16 +161,37 @@ def _kabsch(p: FloatArray, q: FloatArray) -> tuple[float, float, float]:
 
 
 def _line_step(p: FloatArray, q: FloatArray, n: FloatArray) -> tuple[float, float, float]:
-    # residual n.(p + dtheta * perp(p) + t - q), linearized in (tx, ty, dtheta)
-    j = np.column_stack((n[:, 0], n[:, 1], n[:, 1] * p[:, 0] - n[:, 0] * p[:, 1]))
+    # residual n.(p + dtheta * perp(p) + t - q), linearized in (tx, ty, dtheta); filled
+    # in place and solved without numpy's per-call checks: this runs ~20 times a scan, on
+    # a few hundred points, where the small calls' overheads cost as much as the sums
+    j = np.empty((len(p), 3))
+    j[:, :2] = n
+    j[:, 2] = n[:, 1] * p[:, 0] - n[:, 0] * p[:, 1]
     r = np.einsum("ij,ij->i", n, q - p)
     h = j.T @ j
     # Levenberg damping: in a corridor (or on one wall) h is near-singular and an
     # undamped step jumps metres along the unconstrained direction
-    h += (1e-4 * np.trace(h) / 3 + 1e-12) * np.eye(3)
-    dx, dy, dth = (float(v) for v in np.linalg.solve(h, j.T @ r))
+    (a, b, c), (_, d, e), (_, _, f) = h.tolist()
+    damp = 1e-4 * (a + d + f) / 3 + 1e-12
+    g0, g1, g2 = (j.T @ r).tolist()
+    dx, dy, dth = _solve3(a + damp, b, c, d + damp, e, f + damp, g0, g1, g2)
     # the linearization's rotation is about the origin: the caller applies it exactly
     return dx, dy, dth
+
+
+def _solve3(
+    a: float, b: float, c: float, d: float, e: float, f: float, g0: float, g1: float, g2: float
+) -> tuple[float, float, float]:
+    """``[[a, b, c], [b, d, e], [c, e, f]] x = g`` by cofactors (symmetric, damped: never
+    singular), in floats: ``np.linalg.solve``'s checks cost more than the sums of a 3 x 3."""
+    ca, cb, cc = d * f - e * e, c * e - b * f, b * e - c * d
+    cd, ce, cf = a * f - c * c, b * c - a * e, a * d - b * b
+    det = a * ca + b * cb + c * cc
+    return (
+        (ca * g0 + cb * g1 + cc * g2) / det,
+        (cb * g0 + cd * g1 + ce * g2) / det,
+        (cc * g0 + ce * g1 + cf * g2) / det,
+    )
 
 
 def _information(p: FloatArray, n: FloatArray) -> tuple[float, tuple[float, float, float]]:
@@ -221,14 +251,14 @@ def icp(
             if trim < 1 and len(keep) > 3:
                 cut = max(3, math.ceil(trim * len(keep)))
                 keep = keep[np.argpartition(dist[keep], cut - 1)[:cut]]
-            p, q = moved[keep], tgt.points[idx[keep]]
+            pair = idx[keep]
+            p, q = moved[keep], tgt.points[pair]
             if method == "point_to_point":
                 dx, dy, dth = _kabsch(p, q)
             else:
-                dx, dy, dth = _line_step(p, q, tgt.normals[idx[keep]])
+                dx, dy, dth = _line_step(p, q, tgt.normals[pair])
             # compose the increment (applied in the target frame) with the estimate
-            m = se2_matrix(dx, dy, dth) @ se2_matrix(x, y, th)
-            x, y, th = se2_params(m)
+            x, y, th = _compose(dx, dy, dth, x, y, th)
             if math.hypot(dx, dy) < eps and abs(dth) < eps:
                 converged = True
                 break
