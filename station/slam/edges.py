@@ -19,7 +19,7 @@ import math
 import gtsam
 import numpy as np
 
-from station.lidar.icp import Target, transform
+from station.lidar.icp import Target, icp, transform
 from station.lidar.scans import FloatArray
 
 Pose = tuple[float, float, float]
@@ -29,6 +29,11 @@ MAX_SCALE = 100.0  # the sigma grows at most this much along a weak direction
 NEAR = 0.3  # m: pairs for the information
 HUBER_K = 1.345
 FLAGGED_TURN = math.radians(45.0)  # rad: the heading sigma of a flagged match, at least
+#: a keyframe step re-matched (refine) is kept when it moves the front end's by at most this
+#: (m, plus per m of the step; deg) and at least REFINE_SHARE of its points pair up
+REFINE_M = (0.02, 0.05)
+REFINE_DEG = 1.0
+REFINE_SHARE = 0.5
 
 
 def base_sigmas(step: Pose, inflate: float) -> FloatArray:
@@ -40,11 +45,28 @@ def base_sigmas(step: Pose, inflate: float) -> FloatArray:
     return np.array([sxy, sxy, sth])
 
 
-def information(src: FloatArray, tgt: FloatArray, step: Pose) -> FloatArray | None:
+def refine(src: FloatArray, t: Target, step: Pose) -> Pose:
+    """The keyframe step re-matched from the front end's, when the two agree closely.
+
+    The front end chains scan-to-scan matches and each stops a little short of
+    the minimum along a corridor: measured on the simulated floor, its steps are
+    1.1 % short in every direction (a consistent, shrunken map that no closure
+    between laps can correct), while one ICP between the two keyframes, started
+    at the chained step, is 0.03 % off. The re-matched step is kept only close
+    to the chained one, so a keyframe pair that ICP cannot settle (a flagged
+    match, a bare corridor) keeps the front end's.
+    """
+    r = icp(src, t, step, method="point_to_line", max_dist=(1.0, 0.3), trim=0.9)
+    dist = math.hypot(r.x - step[0], r.y - step[1])
+    near = dist <= REFINE_M[0] + REFINE_M[1] * math.hypot(step[0], step[1])
+    turn = abs(math.degrees(r.theta - step[2]))
+    if near and turn <= REFINE_DEG and r.inlier_share >= REFINE_SHARE:
+        return (r.x, r.y, r.theta)
+    return step
+
+
+def information(src: FloatArray, t: Target, step: Pose) -> FloatArray | None:
     """The match's 2 x 2 translational information per point (wall normals) in the target frame."""
-    if len(src) < 10 or len(tgt) < 10:
-        return None
-    t = Target(tgt)
     p = transform(src, *step)
     d, i = t.tree.query(p, distance_upper_bound=NEAR)
     ok = np.isfinite(d)

@@ -28,6 +28,7 @@ from dataclasses import dataclass, field
 import gtsam
 import numpy as np
 
+from station.lidar.icp import Target
 from station.lidar.odometry import relative
 from station.lidar.scans import FloatArray
 from station.slam.closures import (
@@ -40,7 +41,7 @@ from station.slam.closures import (
     path_lengths,
     wide_ratio,
 )
-from station.slam.edges import information, odometry_covariance, odometry_noise
+from station.slam.edges import information, odometry_covariance, odometry_noise, refine
 
 Pose = tuple[float, float, float]
 
@@ -171,6 +172,7 @@ class GraphParams:
     key_deg: float = 15.0
     loops: ClosureParams = field(default_factory=ClosureParams)
     weak: bool = True  # odometry edges stretched along their match's weak direction
+    refine: bool = True  # keyframe steps re-matched keyframe to keyframe (edges.refine)
     cooldown: int = 3  # keyframes after an accepted closure before the next try
     retry: int = 2  # keyframes after a correlative search before the next (each costs)
 
@@ -204,8 +206,14 @@ def graph_slam(
     for n in range(1, len(keys)):
         a, b = keys[n - 1], keys[n]
         step = relative(tuple(front[a]), tuple(front[b]))
-        info = information(points[b], points[a], step) if params.weak else None
-        g.add_odometry(step, 10.0 if bad[a + 1 : b + 1].any() else 1.0, info)
+        flag = bool(bad[a + 1 : b + 1].any())
+        info = None
+        if len(points[a]) >= 10 and len(points[b]) >= 10:
+            t = Target(points[a])
+            if params.refine and not flag:
+                step = refine(points[b], t, step)
+            info = information(points[b], t, step) if params.weak else None
+        g.add_odometry(step, 10.0 if flag else 1.0, info)
         if n - last_loop >= params.cooldown:
             est = g.poses()
             cum = path_lengths(est)
