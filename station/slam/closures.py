@@ -230,7 +230,9 @@ class Verifier:
         if self.fits_graph(c, est) or _strong(c):
             return [c]
         for w in reversed(self.waiting):
-            if self._agree(w, c, est, cum):
+            # two closures onto overlapping old submaps are one view of one place: a
+            # look-alike fits both (Belgioioso: two 1.1 m off, three keyframes apart)
+            if abs(w.i - c.i) > 2 * self.p.submap and self._agree(w, c, est, cum):
                 self.waiting.remove(w)
                 return [w, c]
         self.waiting.append(c)
