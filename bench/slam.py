@@ -240,6 +240,11 @@ def main() -> int:
         "--sim-minutes", type=float, default=20.0, help="the simulated session's length (0: none)"
     )
     ap.add_argument("--no-logs", action="store_true", help="only the simulated session")
+    ap.add_argument(
+        "--sim-session",
+        type=Path,
+        help="a simulated floor session made earlier (not simulated again)",
+    )
     ap.add_argument("--one", nargs=2, metavar=("LOG", "METHOD"), help=argparse.SUPPRESS)
     ap.add_argument("--json", type=Path, help="also write the rows here")
     ap.add_argument("--jobs", type=int, default=1, help="children at once (each on one core)")
@@ -274,9 +279,12 @@ def main() -> int:
     cache_dir = Path(tempfile.mkdtemp(prefix="slam-bench-"))
     if args.front_cache:
         args.front_cache.mkdir(parents=True, exist_ok=True)
-    if args.sim_minutes > 0:
-        console.print(f"simulating {args.sim_minutes:g} min of laps round a map-made floor ...")
-        sim = sim_session(cache_dir, args.sim_minutes)
+    if args.sim_minutes > 0 or args.sim_session:
+        if args.sim_session:
+            sim = args.sim_session
+        else:
+            console.print(f"simulating {args.sim_minutes:g} min of laps round a map-made floor ...")
+            sim = sim_session(cache_dir, args.sim_minutes)
         todo = (
             [(sim, m) for m in methods if m != "rbpf"]
             + todo
