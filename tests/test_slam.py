@@ -377,3 +377,20 @@ def test_corridor_after_turns_on_the_spot_keeps_the_straight_steps_prior() -> No
     assert len(amb) >= 3  # the corridor is there, and flagged
     assert np.all(e[amb] < 0.3)
     assert np.mean(e > 0.2) < 0.05
+
+
+def test_keyframe_step_refined_when_close_and_kept_when_not(tmp_path: Path) -> None:
+    """A front-end step 3 % short is re-matched to the true one; a step 0.4 m off is kept."""
+    from station.lidar.icp import Target
+    from station.slam.edges import refine
+
+    grid = _floor(tmp_path)
+    a, b = np.array([6.0, 1.55, 0.0]), np.array([6.3, 1.55, 0.02])  # a corridor with pillars
+    sa, sb = _world_scans(grid, np.array([a, b]), 3)
+    true = relative(tuple(a), tuple(b))
+    t = Target(sa.points())
+    short = (true[0] * 0.97, true[1], true[2])
+    got = refine(sb.points(), t, short)
+    assert math.hypot(got[0] - true[0], got[1] - true[1]) < 0.003  # from 9 mm off
+    far = (true[0] + 0.4, true[1], true[2])
+    assert refine(sb.points(), t, far) == far
