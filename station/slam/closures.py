@@ -48,6 +48,12 @@ AGREE_DEG = 3.0
 PAIR_M = 0.3  # two closures agree when their loop is this small, plus PAIR_PER_M per metre
 PAIR_DEG = 3.0
 PAIR_PER_M = 0.02
+#: a closure believed on its own (STRONG) moves the graph at most this far (m), or this share
+#: of the path between its ends: a flagged step's heading sigma lets the drift window reach
+#: tens of metres, and on Infinite Corridor two lone look-alikes moved it 13 m (17-33 m of
+#: path); true lone ones moved it 1.8-17 m over 3.6-740 m (Belgioioso, Orebro, the corridor)
+LONE_M = 3.0
+LONE_PER_M = 0.2
 SEARCH_VOXEL = 0.1  # m: the local submap's cell for the correlative search
 
 
@@ -227,7 +233,8 @@ class Verifier:
         turn = abs(d[2]) > math.radians(AGREE_DEG) + self.p.sigmas * sig[c.i, 1]
         if math.hypot(d[0], d[1]) > self.p.search_m + self.p.sigmas * sig[c.i, 0] or turn:
             return []
-        if self.fits_graph(c, est) or _strong(c):
+        lone = max(LONE_M, LONE_PER_M * abs(cum[c.j] - cum[c.i]))
+        if self.fits_graph(c, est) or (_strong(c) and math.hypot(d[0], d[1]) <= lone):
             return [c]
         for w in reversed(self.waiting):
             # two closures onto overlapping old submaps are one view of one place: a

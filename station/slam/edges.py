@@ -54,7 +54,8 @@ def refine(src: FloatArray, t: Target, step: Pose) -> Pose:
     between laps can correct), while one ICP between the two keyframes, started
     at the chained step, is 0.03 % off. The re-matched step is kept only close
     to the chained one, so a keyframe pair that ICP cannot settle (a flagged
-    match, a bare corridor) keeps the front end's.
+    match, a bare corridor) keeps the front end's. Only for keyframes several
+    scans apart (a chain of matches): one scan apart, the step is a match already.
     """
     r = icp(src, t, step, method="point_to_line", max_dist=(1.0, 0.3), trim=0.9)
     dist = math.hypot(r.x - step[0], r.y - step[1])

@@ -210,7 +210,9 @@ def graph_slam(
         info = None
         if len(points[a]) >= 10 and len(points[b]) >= 10:
             t = Target(points[a])
-            if params.refine and not flag:
+            # a keyframe one scan on is the front end's own match (a keyframed log's):
+            # re-matching it only swaps one answer for another (Edmonton 0.15 -> 0.25 m)
+            if params.refine and not flag and b - a > 1:
                 step = refine(points[b], t, step)
             info = information(points[b], t, step) if params.weak else None
         g.add_odometry(step, 10.0 if flag else 1.0, info)
