@@ -22,6 +22,7 @@ and peak memory are its own. Goals (issue 14): front end median <= 2 cm and
 
     python bench/slam.py [--logs aces,seattle] [--methods front,graph,rbpf,kiss]
                          [--rbpf-scans N] [--jobs N] [--front-cache DIR]
+                         [--sim-minutes M | --sim-session DIR] [--no-logs]
 """
 
 from __future__ import annotations
