@@ -5,7 +5,9 @@ Nodes are keyframes: a scan where the robot has moved ``key_m`` or turned
 Odometry edges are the front end's relative poses between consecutive
 keyframes, with a covariance that grows with the step, is inflated where the
 front end flagged a match it could not verify, and is stretched along the
-match's weak direction (:mod:`station.slam.edges`), under a Huber kernel.
+match's weak direction (:mod:`station.slam.edges`), under a Huber kernel. A
+step spanning several scans is re-matched keyframe to keyframe: a chain of
+short matches falls short (:func:`station.slam.edges.refine`).
 
 Loop closures (:mod:`station.slam.closures`): at each keyframe, older
 submaps within the drift accumulated since the last closure are matched by
