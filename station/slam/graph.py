@@ -5,7 +5,9 @@ Nodes are keyframes: a scan where the robot has moved ``key_m`` or turned
 Odometry edges are the front end's relative poses between consecutive
 keyframes, with a covariance that grows with the step, is inflated where the
 front end flagged a match it could not verify, and is stretched along the
-match's weak direction (:mod:`station.slam.edges`), under a Huber kernel.
+match's weak direction (:mod:`station.slam.edges`), under a Huber kernel. A
+step spanning several scans is re-matched keyframe to keyframe: a chain of
+short matches falls short (:func:`station.slam.edges.refine`).
 
 Loop closures (:mod:`station.slam.closures`): at each keyframe, older
 submaps within the drift accumulated since the last closure are matched by
@@ -28,6 +30,7 @@ from dataclasses import dataclass, field
 import gtsam
 import numpy as np
 
+from station.lidar.icp import Target
 from station.lidar.odometry import relative
 from station.lidar.scans import FloatArray
 from station.slam.closures import (
@@ -40,7 +43,7 @@ from station.slam.closures import (
     path_lengths,
     wide_ratio,
 )
-from station.slam.edges import information, odometry_covariance, odometry_noise
+from station.slam.edges import information, odometry_covariance, odometry_noise, refine
 
 Pose = tuple[float, float, float]
 
@@ -171,6 +174,7 @@ class GraphParams:
     key_deg: float = 15.0
     loops: ClosureParams = field(default_factory=ClosureParams)
     weak: bool = True  # odometry edges stretched along their match's weak direction
+    refine: bool = True  # keyframe steps re-matched keyframe to keyframe (edges.refine)
     cooldown: int = 3  # keyframes after an accepted closure before the next try
     retry: int = 2  # keyframes after a correlative search before the next (each costs)
 
@@ -204,8 +208,16 @@ def graph_slam(
     for n in range(1, len(keys)):
         a, b = keys[n - 1], keys[n]
         step = relative(tuple(front[a]), tuple(front[b]))
-        info = information(points[b], points[a], step) if params.weak else None
-        g.add_odometry(step, 10.0 if bad[a + 1 : b + 1].any() else 1.0, info)
+        flag = bool(bad[a + 1 : b + 1].any())
+        info = None
+        if len(points[a]) >= 10 and len(points[b]) >= 10:
+            t = Target(points[a])
+            # a keyframe one scan on is the front end's own match (a keyframed log's):
+            # re-matching it only swaps one answer for another (Edmonton 0.15 -> 0.25 m)
+            if params.refine and not flag and b - a > 1:
+                step = refine(points[b], t, step)
+            info = information(points[b], t, step) if params.weak else None
+        g.add_odometry(step, 10.0 if flag else 1.0, info)
         if n - last_loop >= params.cooldown:
             est = g.poses()
             cum = path_lengths(est)
