@@ -8,13 +8,11 @@ passed, as GMapping's linearUpdate / angularUpdate / temporalUpdate):
 1. the step: the odometry's (the front end's, which comes from the chosen
    odometry method), checked against the leading particle's map: a hill
    climb from it and from constant velocity, and from the best poses of a
-   grid search within 2.5 m and 20 degrees (every heading when the fit stays
-   poor); a searched pose replaces it
+   grid search within 2.5 m and 20 degrees; a searched pose replaces it
    only when it scores clearly better (the front end's wrong steps in
    corridors are a metre or two long, beyond the hill climb's basin). The
    search runs only where a front-end match since the last update failed
-   its fit check, or on odometry nothing checked (and constant velocity is
-   tried only there too);
+   its fit check, or on odometry nothing checked;
 2. proposal: each particle draws its step around that one (GMapping's
    motion noise) and refines it by scan matching against its *own* map: a
    hill climb over (x, y, theta) on the scan's likelihood, all candidate
@@ -59,10 +57,6 @@ SEARCH_STEP_DEG = 2.0
 # repeat every metre or two, and a map slightly off prefers a repeat by a few hundredths
 STEP_TIE = 0.1
 STEP_PER_M = 0.1
-# a searched step whose mean log-likelihood per point stays below this is searched again
-# over every heading, round the odometry's pose and round no motion (Belgioioso's 30 deg
-# front-end errors, beyond the 20 deg window)
-POOR_FIT = -1.0
 
 
 @dataclass
@@ -196,7 +190,7 @@ def _hill_climb(fld: _Local, start: Pose, pts: FloatArray) -> tuple[Pose, float]
     return (float(best[0]), float(best[1]), float(best[2])), best_s
 
 
-def _search(fld: _Local, guess: Pose, pts: FloatArray, deg: float = SEARCH_DEG) -> list[Pose]:
+def _search(fld: _Local, guess: Pose, pts: FloatArray) -> list[Pose]:
     """Starts for the hill climb from a grid search of poses around ``guess``.
 
     Headings within ``SEARCH_DEG`` in ``SEARCH_STEP_DEG`` steps, translations within
@@ -210,7 +204,7 @@ def _search(fld: _Local, guess: Pose, pts: FloatArray, deg: float = SEARCH_DEG) 
     upper = maximum_filter(fld.logf, size=SEARCH_CELL + 1)
     n = int(SEARCH_M / (SEARCH_CELL * RES))
     off = np.arange(-n, n + 1) * SEARCH_CELL
-    heads = guess[2] + np.radians(np.arange(-deg, deg + 1e-9, SEARCH_STEP_DEG))
+    heads = guess[2] + np.radians(np.arange(-SEARCH_DEG, SEARCH_DEG + 1e-9, SEARCH_STEP_DEG))
     c, s = np.cos(heads)[:, None], np.sin(heads)[:, None]
     ix = np.floor((guess[0] + c * pts[:, 0] - s * pts[:, 1]) / RES).astype(np.intp) - fld.x0
     iy = np.floor((guess[1] + s * pts[:, 0] + c * pts[:, 1]) / RES).astype(np.intp) - fld.y0
@@ -251,28 +245,19 @@ def _robust_step(
     fld = _Local(lead.map, guess, pts, margin=SEARCH_M + MARGIN_M)
     base, base_s = _hill_climb(fld, guess, sub)
     best, best_s = base, base_s
-    if cv is not None and search:
+    if cv is not None:
         # constant velocity, the filter's own last step: where the map cannot tell (a
-        # corridor) a front end may say "no motion" after the robot moved a metre. Not
-        # on a step the front end verified: there it swapped good steps for worse ones
-        # (ACES 1.24 m with it, 0.48 without; Edmonton 0.44, 0.12)
+        # corridor) a front end may say "no motion" after the robot moved a metre
         p, sc = _hill_climb(fld, _compose(lead.pose, cv), sub)
         if sc > base_s:
             base, base_s, best, best_s = p, sc, p, sc
-    # (every heading at every search turned corridors round as often as it mended a turn:
-    # it is tried only when the window's best still fits poorly, below)
+    # (every heading was tried too: it turned corridors round as often as it mended a turn)
     # a step the front end verified is not searched: on ACES the search swapped good steps
     # for a repeat of the corridor a metre on (ATE 8.3 m with it, 1.4 m without)
     for start in _search(fld, guess, sub) if search else []:
         p, sc = _hill_climb(fld, start, sub)
         if sc > best_s:
             best, best_s = p, sc
-    if search and best_s < POOR_FIT * len(sub):
-        starts = _search(fld, guess, sub, deg=180.0) + _search(fld, lead.pose, sub, deg=180.0)
-        for start in starts:
-            p, sc = _hill_climb(fld, start, sub)
-            if sc > best_s:
-                best, best_s = p, sc
     lead.local = fld
     need = STEP_TIE + STEP_PER_M * math.hypot(best[0] - base[0], best[1] - base[1])
     if best_s < base_s + need * len(sub):
