@@ -92,6 +92,50 @@ def test_corridor_is_reported_degenerate() -> None:
     assert abs(m.weak_direction[0]) > 0.9  # along the corridor
 
 
+def test_reused_pairs_answer_as_the_tree_does() -> None:
+    """ICP-like small moves, a jump, two gates, points beyond them: the tree's own answers."""
+    rng = np.random.default_rng(3)
+    target = Target(_arena_points((1.2, 0.7, 0.3)), reuse_pairs=True)
+    src = np.vstack((_arena_points((1.3, 0.6, 0.35)), rng.uniform(-9.0, 9.0, (40, 2))))
+    pose, undecided = np.zeros(3), 0
+    for k in range(60):
+        # millimetre steps, and every 20th a jump of decimetres (a new start)
+        pose += rng.normal(0.0, 0.3 if k % 20 == 0 else 0.002, 3) * (1.0, 1.0, 0.2)
+        moved = transform(src, *pose)
+        gate = 1.0 if k % 10 < 4 else 0.3
+        p = target._pairings.get(len(src))
+        if p is not None:  # how many points the pairs kept cannot decide
+            undecided += int((~p._among(moved, p.cx, p.cy, p.base, p.dk, gate)[2]).sum())
+        d, i = target.nearest(moved, gate)
+        d_tree, i_tree = target.tree.query(moved, distance_upper_bound=gate)
+        assert np.array_equal(d, d_tree)
+        paired = np.isfinite(d_tree)
+        assert np.array_equal(i[paired], i_tree[paired])
+        assert 0 < paired.sum() < len(src)  # both kinds of answer were asked for
+    # the pairs did carry over: most points were decided without the tree
+    assert undecided < 0.3 * 59 * len(src)
+
+
+def test_reused_pairs_leave_scan_to_map_odometry_as_it_was() -> None:
+    from station.lidar.odometry import icp_odometry
+    from station.lidar.scans import Scan2D
+
+    ang = np.linspace(-math.pi, math.pi, 360, endpoint=False)
+    scans = []
+    for k in range(12):
+        pose = (1.0 + 0.04 * k, 0.6 + 0.01 * k, 0.2 + 0.03 * k)
+        r = raycast(arena_walls(3.0, 1.5), pose, ang, 8.0)
+        scans.append(Scan2D(t_ns=k * 100_000_000, angles=ang, ranges=r, max_range=8.0))
+    on = icp_odometry(scans).trajectory
+    with pytest.MonkeyPatch.context() as mp:
+        import station.lidar.odometry as odometry
+
+        mp.setattr(odometry, "Target", lambda points, **_kw: Target(points))
+        off = icp_odometry(scans).trajectory
+    assert np.array_equal(on.x, off.x) and np.array_equal(on.theta, off.theta)
+    assert abs(on.x[-1] - on.x[0]) > 0.1  # it did move
+
+
 def test_aces_scan_to_scan_agrees_with_corrected_poses() -> None:
     """Consecutive scans (~1 m, ~10 deg apart) against the corrected (SLAM) poses.
 

@@ -123,7 +123,8 @@ class Reference:
 
     def fit(self, moved: FloatArray) -> Fit:
         """The fit of source points already moved into the target frame."""
-        on = self._on(moved)
+        # a match's result: its pairs are known from the match's last iterations
+        on = self._on(moved, *self.target.nearest(moved, NEAR_DIST))
         o = self.origin
         local = transform(moved - o[:2], 0.0, 0.0, -o[2]) if any(o) else moved
         r = np.hypot(local[:, 0], local[:, 1])
@@ -132,12 +133,11 @@ class Reference:
         ratio = share / overlap if overlap >= MIN_OVERLAP else 0.0
         return Fit(share, overlap, ratio)
 
-    def _on(self, moved: FloatArray) -> np.ndarray:
-        """Which points lie on a wall of the target."""
+    def _on(self, moved: FloatArray, d: FloatArray, i: np.ndarray) -> np.ndarray:
+        """Which points lie on a wall of the target, given their nearest (within NEAR_DIST)."""
         # on a wall: within FIT_DIST of its line, and near one of its points (sparse
         # beams far away sample a wall 10 cm apart, so a point-to-point gate would
         # fail right poses)
-        d, i = self.target.tree.query(moved, distance_upper_bound=NEAR_DIST)
         on = np.isfinite(d)
         j = i[on]
         off = np.einsum("ij,ij->i", self.target.normals[j], moved[on] - self.target.points[j])
@@ -149,7 +149,11 @@ class Reference:
 
     def share(self, moved: FloatArray) -> float:
         """The share of :meth:`fit` alone (no overlap): cheap enough for a line search."""
-        return float(self._on(moved).mean()) if len(moved) else 0.0
+        if not len(moved):
+            return 0.0
+        # slid rigidly by metres: nothing is known of these pairs, ask the tree
+        d, i = self.target.tree.query(moved, distance_upper_bound=NEAR_DIST)
+        return float(self._on(moved, d, i).mean())
 
     @property
     def grid(self) -> _Blurred:

@@ -68,6 +68,10 @@ COARSE_TOL = 1e-3  # m and rad: convergence of every gate but the last
 #: 29 iterations on average, up to 50 a gate; 10, and 20 for the last gate in odometry,
 #: leave the pair errors as they were at 1.6x the speed)
 COARSE_MAX_ITER = 10
+#: m: a nearest-neighbour query looks this far beyond the gate, so that a point with no
+#: target point within the gate stays known to have none while it moves less than this
+PAIR_MARGIN = 0.05
+PAIR_K = 6  # ... and finds this many nearest: the last bounds the others' distances
 
 
 @dataclass(frozen=True)
@@ -120,10 +124,12 @@ class Target:
     """A target point set with its KD-tree and normals, built once and reused.
 
     Scan-to-map matching and the bench match many sources against one target;
-    building the tree and the normals once makes that cheap.
+    building the tree and the normals once makes that cheap. ``reuse_pairs``
+    keeps each source's last pairs between queries (:meth:`nearest`).
     """
 
-    def __init__(self, points: FloatArray, normal_k: int = 5) -> None:
+    def __init__(self, points: FloatArray, normal_k: int = 5, *, reuse_pairs: bool = False) -> None:
+        self.reuse_pairs = reuse_pairs
         self.points = np.ascontiguousarray(points, dtype=np.float64)
         if len(self.points) < 3:
             raise ValueError(f"ICP target needs at least 3 points, has {len(self.points)}")
@@ -131,6 +137,101 @@ class Target:
         k = min(normal_k, len(self.points))
         _, idx = self.tree.query(self.points, k=k)
         self.normals = _pca_normals(self.points[idx])
+        self._pairings: dict[int, _Pairing] = {}
+
+    def nearest(self, moved: FloatArray, gate: float) -> tuple[FloatArray, np.ndarray]:
+        """``tree.query(moved, distance_upper_bound=gate)`` for a source that moves a little.
+
+        With ``reuse_pairs``, each source size keeps what its last queries found
+        (:class:`_Pairing`): ICP's iterations, the second de-skew pass and the
+        fit of the result all query nearly the same points. Any points are
+        answered exactly either way; it pays where a target takes a few long
+        matches from close starts (scan-to-map odometry: 9 iterations a match,
+        -15 to -20 % CPU), not where it takes many short ones from far apart
+        (the keyframed logs' searches: +40 %), so it is off by default.
+        """
+        if not self.reuse_pairs:
+            d, i = self.tree.query(moved, distance_upper_bound=gate)
+            return d, i
+        pairing = self._pairings.get(len(moved))
+        if pairing is None:
+            pairing = self._pairings[len(moved)] = _Pairing(self.tree, self.points, len(moved))
+        return pairing.nearest(moved, gate)
+
+
+class _Pairing:
+    """Nearest target points of a moving source, exact, re-queried only where they could change.
+
+    ICP moves its source by millimetres an iteration, so a point's nearest
+    target point is mostly one of the few nearest when it was last queried:
+    with the ``PAIR_K``-th nearest at ``dk`` then, a point since moved by
+    ``delta`` is at least ``dk - delta`` from any but the ``PAIR_K - 1``
+    nearest. Where the nearest of those (distances computed anew) is closer
+    than that, it is the nearest; where none is within the gate and ``dk -
+    delta`` is not either, there is none. Only the points left undecided are
+    queried again. The answers are the KD-tree's own (ties aside) at a
+    fraction of its cost: the queries were 44 % of an hour's scan matching.
+    """
+
+    def __init__(self, tree: cKDTree, points: FloatArray, n: int) -> None:
+        self.tree = tree
+        # a sentinel row for the tree's "none found" index (len(points)), far from all
+        self.points = np.vstack((points, (np.inf, np.inf)))
+        self.base = np.zeros((n, 2))  # where each point was when last queried
+        self.cand = np.full((n, PAIR_K - 1), len(points), dtype=np.intp)  # its nearest then
+        self.cx = np.full((n, PAIR_K - 1), np.inf)  # ... their coordinates
+        self.cy = np.full((n, PAIR_K - 1), np.inf)
+        self.dk = np.full(n, -np.inf)  # ... the PAIR_K-th distance, at most the bound (-inf: none)
+
+    def _query(self, moved: FloatArray, which: np.ndarray | slice, gate: float) -> None:
+        bound = gate + PAIR_MARGIN
+        d, i = self.tree.query(moved[which], k=PAIR_K, distance_upper_bound=bound)
+        self.base[which] = moved[which]
+        c = i[:, :-1]
+        q = self.points[c]
+        self.cand[which] = c
+        self.cx[which] = q[:, :, 0]
+        self.cy[which] = q[:, :, 1]
+        self.dk[which] = np.minimum(d[:, -1], bound)
+
+    def nearest(self, moved: FloatArray, gate: float) -> tuple[FloatArray, np.ndarray]:
+        """``tree.query(moved, distance_upper_bound=gate)``: distances (inf: none) and indices."""
+        dist, j, sure = self._among(moved, self.cx, self.cy, self.base, self.dk, gate)
+        idx = self.cand[np.arange(len(moved)), j]
+        if not sure.all():
+            open_ = np.flatnonzero(~sure)
+            if len(open_) * 2 > len(moved):  # mostly undecided: one query of all is cheaper
+                self._query(moved, slice(None), gate)
+                dist, j, _ = self._among(moved, self.cx, self.cy, self.base, self.dk, gate)
+                idx = self.cand[np.arange(len(moved)), j]
+            else:
+                self._query(moved, open_, gate)
+                m = moved[open_]
+                d, j, _ = self._among(m, self.cx[open_], self.cy[open_], m, self.dk[open_], gate)
+                dist[open_], idx[open_] = d, self.cand[open_, j]
+        # the tree pairs a point closer than the gate (strictly): so does this
+        dist[dist >= gate] = np.inf
+        return dist, idx
+
+    @staticmethod
+    def _among(
+        moved: FloatArray,
+        cx: FloatArray,
+        cy: FloatArray,
+        base: FloatArray,
+        dk: FloatArray,
+        gate: float,
+    ) -> tuple[FloatArray, np.ndarray, np.ndarray]:
+        """The nearest of each point's candidates (distance, column) and whether it is sure."""
+        ex = cx - moved[:, 0:1]
+        ey = cy - moved[:, 1:2]
+        e = ex * ex + ey * ey
+        j = e.argmin(axis=1)
+        best = np.sqrt(e.min(axis=1))
+        diff = moved - base
+        reach = dk - np.sqrt(diff[:, 0] * diff[:, 0] + diff[:, 1] * diff[:, 1])
+        sure = (best < reach) | ((best >= gate) & (reach >= gate))
+        return best, j, sure
 
 
 def _pca_normals(nb: FloatArray) -> FloatArray:
@@ -243,7 +344,7 @@ def icp(
         for _ in range(max_iter if last else min(max_iter, COARSE_MAX_ITER)):
             iterations += 1
             moved = transform(src, x, y, th)
-            dist, idx = tgt.tree.query(moved, distance_upper_bound=gate)
+            dist, idx = tgt.nearest(moved, gate)
             keep = np.flatnonzero(np.isfinite(dist))
             if len(keep) < 3:
                 x, y, th = init  # lost: report the guess, not a half-way jump

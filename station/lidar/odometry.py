@@ -265,7 +265,9 @@ def icp_odometry(
                 # local map in the frame of the latest pose (keeps coordinates small)
                 inv = np.asarray(np.linalg.inv(se2_matrix(*poses[-1])), dtype=np.float64)
                 local = transform(np.vstack(window), *se2_params(inv))
-                target = Target(voxel_means(local, map_voxel) if map_voxel > 0 else local)
+                pts_map = voxel_means(local, map_voxel) if map_voxel > 0 else local
+                # two long matches (the de-skew passes) from close starts: pairs carry over
+                target = Target(pts_map, reuse_pairs=True)
             if robust:
                 rm = robust_match(
                     pts, Reference(target, prev_pts), step, match, starts=starts, prior=prior
