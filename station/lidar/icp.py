@@ -147,7 +147,7 @@ class Target:
         fit of the result all query nearly the same points. Any points are
         answered exactly either way; it pays where a target takes a few long
         matches from close starts (scan-to-map odometry: 9 iterations a match,
-        -15 to -20 % CPU), not where it takes many short ones from far apart
+        -14 % CPU over the simulated hour), not where it takes many short ones from far apart
         (the keyframed logs' searches: +40 %), so it is off by default.
         """
         if not self.reuse_pairs:
@@ -195,7 +195,11 @@ class _Pairing:
         self.dk[which] = np.minimum(d[:, -1], bound)
 
     def nearest(self, moved: FloatArray, gate: float) -> tuple[FloatArray, np.ndarray]:
-        """``tree.query(moved, distance_upper_bound=gate)``: distances (inf: none) and indices."""
+        """``tree.query(moved, distance_upper_bound=gate)``: distances (inf: none) and indices.
+
+        (The index of a point with none is not the tree's ``len(points)``: read it only
+        where the distance is finite.)
+        """
         dist, j, sure = self._among(moved, self.cx, self.cy, self.base, self.dk, gate)
         idx = self.cand[np.arange(len(moved)), j]
         if not sure.all():
