@@ -48,6 +48,11 @@ AGREE_DEG = 3.0
 PAIR_M = 0.3  # two closures agree when their loop is this small, plus PAIR_PER_M per metre
 PAIR_DEG = 3.0
 PAIR_PER_M = 0.02
+#: ... and its heading within PAIR_DEG plus this per metre of the loop's span. It was 0.01 rad
+#: (0.57 deg) per metre, 76 deg at Belgioioso's 128 m span, where a false closure paired with a
+#: true one whose loop was 34.5 deg off (1.02 m -> 0.277 m with 0.05); the true pairs measured
+#: on Acapulco, ACES and Belgioioso are within 3.3 deg at spans of 1-131 m
+PAIR_DEG_PER_M = 0.05
 #: a closure believed on its own (STRONG) moves the graph at most this far (m), or this share
 #: of the path between its ends: a flagged step's heading sigma lets the drift window reach
 #: tens of metres, and on Infinite Corridor two lone look-alikes moved it 13 m (17-33 m of
@@ -269,6 +274,5 @@ class Verifier:
         )
         x, y, th = se2_params(loop)
         span = abs(cum[b.j] - cum[a.j]) + abs(cum[b.i] - cum[a.i])
-        return math.hypot(x, y) <= PAIR_M + PAIR_PER_M * span and abs(
-            math.degrees(th)
-        ) <= PAIR_DEG + math.degrees(PAIR_PER_M * span / 2)
+        near = math.hypot(x, y) <= PAIR_M + PAIR_PER_M * span
+        return near and abs(math.degrees(th)) <= PAIR_DEG + PAIR_DEG_PER_M * span
