@@ -21,7 +21,7 @@ and peak memory are its own. Goals (issue 14): front end median <= 2 cm and
 <= 30 cm; graph >= 20 scans/s, rbpf >= 5 scans/s.
 
     python bench/slam.py [--logs aces,seattle] [--methods front,graph,rbpf,kiss]
-                         [--rbpf-scans N] [--jobs N] [--front-cache DIR]
+                         [--rbpf-scans N] [--rbpf-seeds 0,1,2] [--jobs N] [--front-cache DIR]
                          [--sim-minutes M | --sim-session DIR] [--no-logs]
 """
 
@@ -110,8 +110,13 @@ def _front(
 def one(
     log_path: Path, method: str, rbpf_scans: int, cache_dir: Path | None = None
 ) -> list[dict[str, object]]:
-    """Rows for ``method`` on one log; ``graph`` also gives the front end's row (it runs it)."""
+    """Rows for ``method`` on one log; ``graph`` also gives the front end's row (it runs it).
+
+    ``rbpf@N`` is the particle filter drawing from seed N (``rbpf`` is seed 0).
+    """
     from station.slam.run import run_slam
+
+    method, _, seed = method.partition("@")
 
     scans, t, ref = _load(log_path)
     if method == "rbpf" and rbpf_scans > 0:
@@ -130,7 +135,7 @@ def one(
         if method in ("front", "graph"):
             runs.append(("front", fest, t_front, {"flagged": sum(fe[1]), "flags": fe[1]}))
         if method != "front":
-            r = run_slam(scans, t, method, particles=30, front=fe)
+            r = run_slam(scans, t, method, particles=30, front=fe, seed=int(seed or 0))
             est = np.column_stack((r.trajectory.x, r.trajectory.y, r.trajectory.theta))
             lc = r.summary()["loop_closures"]
             assert isinstance(lc, dict)
@@ -138,7 +143,9 @@ def one(
             if method == "rbpf":
                 extra |= {"neff_min": min(r.neff, default=0), "resamples": r.resamples}
                 extra["map_mb"] = r.map_bytes / 1e6
-            runs.append((method, est, time.process_time() - t0, extra))
+            runs.append(
+                (f"{method}@{seed}" if seed else method, est, time.process_time() - t0, extra)
+            )
     return [_row(log_path, scans, t, ref, m, est, secs, extra) for m, est, secs, extra in runs]
 
 
@@ -236,6 +243,11 @@ def main() -> int:
     ap.add_argument("--logs", default="", help="comma-separated log names (default: all)")
     ap.add_argument("--methods", default=",".join(METHODS))
     ap.add_argument("--rbpf-scans", type=int, default=0, help="rbpf on the first N (0: all)")
+    ap.add_argument(
+        "--rbpf-seeds",
+        default="0",
+        help="comma-separated seeds of the particle filter, a row each (its ATE depends on them)",
+    )
     ap.add_argument("--cache", type=Path, help=argparse.SUPPRESS)
     ap.add_argument(
         "--sim-minutes", type=float, default=20.0, help="the simulated session's length (0: none)"
@@ -272,11 +284,16 @@ def main() -> int:
     if args.no_logs:
         logs = []
     methods = [m for m in args.methods.split(",") if m]
+    if "rbpf" in methods:  # one child per seed: rbpf@N; rbpf alone is seed 0
+        seeds = [int(s) for s in args.rbpf_seeds.split(",") if s]
+        methods = [m for m in methods if m != "rbpf"] + [
+            f"rbpf@{s}" if s else "rbpf" for s in seeds
+        ]
     console = Console(width=160)
     rows: list[dict[str, object]] = []
     env = {**os.environ, "PYTHONPATH": str(REPO)}
     # rbpf last: its child reuses the front end the graph's child left in the cache
-    todo = [(log, m) for m in sorted(methods, key=lambda m: m == "rbpf") for log in logs]
+    todo = [(log, m) for m in sorted(methods, key=lambda m: m.startswith("rbpf")) for log in logs]
     cache_dir = Path(tempfile.mkdtemp(prefix="slam-bench-"))
     if args.front_cache:
         args.front_cache.mkdir(parents=True, exist_ok=True)
@@ -287,9 +304,9 @@ def main() -> int:
             console.print(f"simulating {args.sim_minutes:g} min of laps round a map-made floor ...")
             sim = sim_session(cache_dir, args.sim_minutes)
         todo = (
-            [(sim, m) for m in methods if m != "rbpf"]
+            [(sim, m) for m in methods if not m.startswith("rbpf")]
             + todo
-            + [(sim, "rbpf")] * ("rbpf" in methods)
+            + [(sim, m) for m in methods if m.startswith("rbpf")]
         )
     running: list[tuple[Path, str, subprocess.Popen[bytes], Path]] = []
     started = 0
@@ -323,7 +340,13 @@ def main() -> int:
             if args.json:  # as the rows come: a run cut short keeps what it has
                 args.json.write_text(json.dumps(rows, indent=1))
     order = {m: k for k, m in enumerate(("front", *METHODS))}
-    rows.sort(key=lambda r: (str(r["log"]), order.get(str(r["method"]), 99)))
+    rows.sort(
+        key=lambda r: (
+            str(r["log"]),
+            order.get(str(r["method"]).split("@")[0], 99),
+            str(r["method"]),
+        )
+    )
     shutil.rmtree(cache_dir, ignore_errors=True)
     _table(console, rows, args.rbpf_scans)
     if args.json:
@@ -334,7 +357,7 @@ def main() -> int:
 def _line(console: Console, row: dict[str, Any]) -> None:
     m = row["method"]
     console.print(
-        f"{row['log']:18} {m:6} {row['scans']:5} scans  med {row['med_cm']:6.2f} cm "
+        f"{row['log']:18} {m:7} {row['scans']:5} scans  med {row['med_cm']:6.2f} cm "
         f"{row['med_deg']:.2f} deg  off20 {100 * row['off20']:5.1f} %  "
         f"ATE {row['ate_m']:.3f} m  "
         f"map {100 * row['map_est_in_ref']:.0f}/{100 * row['map_ref_in_est']:.0f} %  "
